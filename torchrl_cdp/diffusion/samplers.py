@@ -1,0 +1,228 @@
+"""Samplers of the reverse diffusion process, as small pure functions (k-diffusion style).
+
+Every sampler has the signature ``sample_x(x0_fn, x, ts, schedule, ...)``:
+
+- ``x0_fn(x, t) -> x0_hat`` is the data prediction of the denoiser at noisy input ``x`` and
+  time ``t`` (a tensor of shape ``x.shape[:1]``); build it from an epsilon network with
+  :func:`x0_from_eps`, and clip it to the action bounds with :func:`clipped`.
+- ``x`` is the initial noise at ``ts[0]``; ``ts`` a decreasing time grid
+  (:meth:`VPSchedule.time_grid`).
+- ``return_trajectory=True`` also returns a :class:`SamplerTrajectory` with every ``x_i`` and
+  ``x0_hat_i`` along the grid (for the diagnostics in :mod:`torchrl_cdp.contraction`).
+
+Example:
+    >>> import torch
+    >>> from torchrl_cdp.diffusion import make_schedule, sample_dpmsolver_2m
+    >>> sched = make_schedule("linear")
+    >>> x0_fn = lambda x, t: torch.zeros_like(x) + 0.5   # a point mass at 0.5
+    >>> out = sample_dpmsolver_2m(x0_fn, torch.randn(4, 2), sched.time_grid(15), sched)
+    >>> bool(torch.allclose(out, torch.full((4, 2), 0.5), atol=0.05))
+    True
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from .schedules import VPSchedule
+
+__all__ = [
+    "SamplerTrajectory",
+    "x0_from_eps",
+    "eps_from_x0",
+    "clipped",
+    "sample_dpmsolver_2m",
+    "sample_ddim",
+    "sample_ddpm",
+    "sample_euler",
+    "diffusion_x_steps",
+    "SAMPLERS",
+    "get_sampler",
+    "step_map_coefficients",
+]
+
+X0Fn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class SamplerTrajectory:
+    """States ``xs[i]`` at ``ts[i]`` (``len(ts)`` entries) and predictions ``x0s[i]`` made at ``ts[i]``."""
+
+    ts: torch.Tensor
+    xs: torch.Tensor
+    x0s: torch.Tensor
+
+
+def _bcast(c: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    return c.reshape(c.shape + (1,) * (x.ndim - c.ndim))
+
+
+def x0_from_eps(eps_fn, schedule: VPSchedule) -> X0Fn:
+    """Data prediction ``(x - sigma_t eps_hat) / alpha_t`` from an epsilon prediction ``eps_fn(x, t)``."""
+
+    def x0_fn(x, t):
+        return (x - _bcast(schedule.sigma(t), x) * eps_fn(x, t)) / _bcast(schedule.alpha(t), x)
+
+    return x0_fn
+
+
+def eps_from_x0(x0: torch.Tensor, x: torch.Tensor, t: torch.Tensor, schedule: VPSchedule) -> torch.Tensor:
+    """Epsilon implied by a data prediction: ``(x - alpha_t x0) / sigma_t``."""
+    return (x - _bcast(schedule.alpha(t), x) * x0) / _bcast(schedule.sigma(t), x)
+
+
+def clipped(x0_fn: X0Fn, low: torch.Tensor | float | None, high: torch.Tensor | float | None) -> X0Fn:
+    """Clip the predicted action to ``[low, high]`` (the action bounds) at every solver step."""
+    if low is None and high is None:
+        return x0_fn
+
+    def fn(x, t):
+        return x0_fn(x, t).clamp(min=low, max=high)
+
+    return fn
+
+
+def _full(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    return t.to(x.dtype).expand(x.shape[0])
+
+
+def _record(traj, x, x0):
+    if traj is not None:
+        traj[0].append(x)
+        traj[1].append(x0)
+
+
+def _finish(x, ts, traj, x0_last):
+    if traj is None:
+        return x
+    xs, x0s = traj
+    xs.append(x)
+    x0s.append(x0_last)
+    return x, SamplerTrajectory(ts=ts, xs=torch.stack(xs), x0s=torch.stack(x0s))
+
+
+def sample_dpmsolver_2m(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSchedule, *,
+                        return_trajectory: bool = False):
+    """DPM-Solver++(2M), data prediction, multistep second order (Lu et al. 2022, Alg. 2).
+
+    ``x_{i+1} = (sigma_{i+1}/sigma_i) x_i - alpha_{i+1} expm1(-h) D_i`` with
+    ``D_i = (1 + 1/(2r)) x0_i - 1/(2r) x0_{i-1}``, ``r = h_{i-1}/h_i`` (``D_0 = x0_0``).
+    """
+    alphas, sigmas, lams = schedule.alpha(ts), schedule.sigma(ts), schedule.log_snr(ts)
+    # the per-step coefficients for the whole grid at once, with the same elementwise ops as
+    # per step (same values): a dozen scalar-tensor ops per step dominated small-batch sampling
+    h = lams[1:] - lams[:-1]
+    x_coef = sigmas[1:] / sigmas[:-1]
+    d_coef = alphas[1:] * torch.expm1(-h)
+    prev_coef = 1 / (2 * (h[:-1] / h[1:]))  # 1/(2r) of steps 1.., r = h_{i-1} / h_i
+    cur_coef = 1 + prev_coef
+    times = ts.to(x.dtype).unsqueeze(-1).expand(-1, x.shape[0])  # row i is _full(ts[i], x)
+    traj = ([], []) if return_trajectory else None
+    x0_prev = None
+    x0 = None
+    for i in range(len(ts) - 1):
+        x0 = x0_fn(x, times[i])
+        _record(traj, x, x0)
+        d = x0 if x0_prev is None else cur_coef[i - 1] * x0 - prev_coef[i - 1] * x0_prev
+        x = x_coef[i] * x - d_coef[i] * d
+        x0_prev = x0
+    return _finish(x, ts, traj, x0 if x0 is not None else x)
+
+
+def sample_ddim(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSchedule, *,
+                return_trajectory: bool = False):
+    """Deterministic DDIM (eta = 0): ``x_{i+1} = alpha_{i+1} x0_i + sigma_{i+1} eps_i``.
+
+    Identical to first-order DPM-Solver++; its step map ``x_i -> x_{i+1}`` is the one the
+    ``"step_map"`` contraction loss bounds (:func:`step_map_coefficients`).
+    """
+    alphas, sigmas = schedule.alpha(ts), schedule.sigma(ts)
+    traj = ([], []) if return_trajectory else None
+    x0 = None
+    for i in range(len(ts) - 1):
+        x0 = x0_fn(x, _full(ts[i], x))
+        _record(traj, x, x0)
+        eps = (x - alphas[i] * x0) / sigmas[i]
+        x = alphas[i + 1] * x0 + sigmas[i + 1] * eps
+    return _finish(x, ts, traj, x0 if x0 is not None else x)
+
+
+def sample_ddpm(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSchedule, *,
+                generator: torch.Generator | None = None, noise: bool = True,
+                return_trajectory: bool = False):
+    """Ancestral DDPM: draw ``x_s ~ q(x_s | x_t, x0_hat)``, the Gaussian posterior of the forward process.
+
+    ``noise=False`` uses the posterior mean (deterministic); the last step never adds noise.
+    """
+    alphas, sigmas = schedule.alpha(ts), schedule.sigma(ts)
+    traj = ([], []) if return_trajectory else None
+    x0 = None
+    n = len(ts) - 1
+    for i in range(n):
+        x0 = x0_fn(x, _full(ts[i], x))
+        _record(traj, x, x0)
+        a_t, s_t, a_s, s_s = alphas[i], sigmas[i], alphas[i + 1], sigmas[i + 1]
+        a_ts = a_t / a_s
+        var_ts = s_t ** 2 - a_ts ** 2 * s_s ** 2  # variance of q(x_t | x_s)
+        mean = (a_ts * s_s ** 2 / s_t ** 2) * x + (a_s * var_ts / s_t ** 2) * x0
+        if noise and i < n - 1:
+            std = torch.sqrt(var_ts * s_s ** 2 / s_t ** 2)
+            mean = mean + std * torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        x = mean
+    return _finish(x, ts, traj, x0 if x0 is not None else x)
+
+
+def sample_euler(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSchedule, *,
+                 return_trajectory: bool = False):
+    """Euler integration of the probability-flow ODE ``da/dt = f(t) a + h(t) eps_theta(a, t)`` (paper eq. 4)."""
+    traj = ([], []) if return_trajectory else None
+    x0 = None
+    for i in range(len(ts) - 1):
+        t = ts[i]
+        x0 = x0_fn(x, _full(t, x))
+        _record(traj, x, x0)
+        eps = eps_from_x0(x0, x, t.reshape(1), schedule)
+        x = x + (ts[i + 1] - t) * (schedule.f(t) * x + schedule.h(t) * eps)
+    return _finish(x, ts, traj, x0 if x0 is not None else x)
+
+
+def diffusion_x_steps(x0_fn: X0Fn, x: torch.Tensor, t_end: torch.Tensor | float, num_extra_steps: int) -> torch.Tensor:
+    """DBC's "Diffusion-X": extra denoising steps at the smallest noise level.
+
+    Each step replaces ``x`` by ``x0_hat(x, t_end)``: for small ``sigma`` this is
+    ``x + sigma^2/alpha * score(x)``, a step uphill in density that sharpens the modes
+    (Pearce et al. 2023, section 4).
+    """
+    t_end = torch.as_tensor(t_end, dtype=x.dtype, device=x.device)
+    for _ in range(num_extra_steps):
+        x = x0_fn(x, _full(t_end, x))
+    return x
+
+
+def step_map_coefficients(schedule: VPSchedule, t: torch.Tensor, s: torch.Tensor):
+    """Coefficients ``(a, b)`` of one DDIM / first-order DPM-Solver++ step ``x_s = a x_t + b x0_hat(x_t)``.
+
+    ``a = sigma_s / sigma_t`` and ``b = alpha_s - sigma_s alpha_t / sigma_t`` (> 0 for ``s < t``), so
+    the step map's Jacobian is ``a I + b J_x0``. Written with the log-SNR step ``h = lambda_s - lambda_t``:
+    ``a = (sigma_s / sigma_t)``, ``b = -alpha_s expm1(-h)``.
+    """
+    a = schedule.sigma(s) / schedule.sigma(t)
+    b = -schedule.alpha(s) * torch.expm1(-(schedule.log_snr(s) - schedule.log_snr(t)))
+    return a, b
+
+
+SAMPLERS = {
+    "dpmsolver++_2m": sample_dpmsolver_2m,
+    "ddim": sample_ddim,
+    "ddpm": sample_ddpm,
+    "euler": sample_euler,
+}
+
+
+def get_sampler(name: str):
+    """Sampler function by name: ``"dpmsolver++_2m"`` (default), ``"ddim"``, ``"ddpm"``, ``"euler"``."""
+    if name not in SAMPLERS:
+        raise ValueError(f"unknown solver {name!r}; expected one of {sorted(SAMPLERS)}")
+    return SAMPLERS[name]

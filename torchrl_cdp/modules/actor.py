@@ -1,0 +1,279 @@
+"""``ContractiveDiffusionActor``: a TensorDict diffusion policy with DPM-Solver++ sampling.
+
+The actor owns a denoiser backbone and a VP schedule, maps ``observation -> action`` by solving
+the reverse diffusion ODE, and exposes the pieces the losses need (``add_noise``,
+``predict_noise``, ``denoise``). It follows :class:`torchrl.modules.DiffusionActor`'s contract:
+``in_keys=["observation"]``, ``out_keys=["action"]``, and ``ExplorationType.DETERMINISTIC``
+starts the chain from a zero latent instead of ``N(0, I)``.
+
+Example:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_cdp import ContractiveDiffusionActor
+    >>> actor = ContractiveDiffusionActor(action_dim=2, obs_dim=4, num_steps=5)
+    >>> td = actor(TensorDict({"observation": torch.randn(3, 4)}, batch_size=[3]))
+    >>> td["action"].shape
+    torch.Size([3, 2])
+    >>> actor.sample(torch.randn(3, 4), num_samples=10).shape   # 10 candidates per state
+    torch.Size([3, 10, 2])
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data import Bounded, Composite, TensorSpec
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from ..diffusion.samplers import clipped, diffusion_x_steps, eps_from_x0, get_sampler
+from ..diffusion.schedules import VPSchedule, make_schedule
+from ..nn.denoisers import make_denoiser
+
+__all__ = ["ContractiveDiffusionActor"]
+
+PREDICTIONS = ("epsilon", "sample")
+
+
+def _as_shape(dim, name) -> tuple[int, ...]:
+    shape = (dim,) if isinstance(dim, int) else tuple(int(d) for d in dim)
+    if not shape or any(d < 1 for d in shape):
+        raise ValueError(f"{name} must be a positive int or a shape of positive ints, got {dim!r}")
+    return shape
+
+
+class ContractiveDiffusionActor(TensorDictModuleBase):
+    """Diffusion policy ``pi(a | s)`` sampled with an ODE solver; the actor of CDP, EDP and DBC.
+
+    Args:
+        action_dim: action size, or a shape such as ``(horizon, action_dim)`` for action chunks
+            (the denoiser sees it flattened).
+        obs_dim: observation size or shape (flattened into the condition); needed when no
+            ``denoiser`` is given. ``0`` means unconditional.
+        denoiser: a backbone called as ``denoiser(noisy_action, t, condition)`` on flattened
+            actions; defaults to the DQL MLP (``denoiser_kwargs`` go to it).
+
+    Keyword Args:
+        in_keys / out_keys: TensorDict keys (``["observation"]`` / ``["action"]``).
+        spec: the action spec; a :class:`~torchrl.data.Bounded` spec gives the clipping bounds.
+        schedule: ``"linear"`` (default) or ``"cosine"``, or a :class:`VPSchedule`.
+        prediction: what the backbone predicts, ``"epsilon"`` (noise) or ``"sample"`` (clean action).
+        solver: ``"dpmsolver++_2m"`` (default), ``"ddim"``, ``"ddpm"`` or ``"euler"``.
+        num_steps: solver steps (15).
+        time_spacing: ``"logsnr"`` (default) or ``"uniform"`` time grid.
+        action_low / action_high: clipping bounds when no bounded spec is given.
+        clip_denoised: clip the predicted clean action to the bounds at every solver step.
+        num_extra_steps: DBC's "Diffusion-X" extra final denoising steps (0).
+        temperature: scale of the initial noise (1.0).
+        observation_encoder: optional module applied to the observation before flattening
+            (image encoders); its output size must match the denoiser's condition size.
+        denoiser_type / denoiser_kwargs: the default backbone (``"dql_mlp"`` or ``"residual_mlp"``).
+    """
+
+    def __init__(self, action_dim: int | Sequence[int], obs_dim: int | Sequence[int] | None = None,
+                 denoiser: nn.Module | None = None, *, in_keys: Sequence[NestedKey] | None = None,
+                 out_keys: Sequence[NestedKey] | None = None, spec: TensorSpec | None = None,
+                 schedule: str | VPSchedule = "linear", prediction: str = "epsilon",
+                 solver: str = "dpmsolver++_2m", num_steps: int = 15, time_spacing: str = "logsnr",
+                 action_low: float | torch.Tensor | None = None, action_high: float | torch.Tensor | None = None,
+                 clip_denoised: bool = True, num_extra_steps: int = 0, temperature: float = 1.0,
+                 observation_encoder: nn.Module | None = None, denoiser_type: str = "dql_mlp",
+                 denoiser_kwargs: dict | None = None):
+        super().__init__()
+        self.in_keys = list(in_keys) if in_keys is not None else ["observation"]
+        self.out_keys = list(out_keys) if out_keys is not None else ["action"]
+        if len(self.in_keys) != 1 or len(self.out_keys) != 1:
+            raise ValueError(f"expected one in_key and one out_key, got in_keys={self.in_keys}, out_keys={self.out_keys}")
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
+        self.action_shape = _as_shape(action_dim, "action_dim")
+        self.action_numel = math.prod(self.action_shape)
+        self.obs_shape = None if obs_dim is None else ((0,) if obs_dim == 0 else _as_shape(obs_dim, "obs_dim"))
+        if denoiser is None:
+            if self.obs_shape is None and observation_encoder is None:
+                raise ValueError("obs_dim is required when no denoiser is given (0 for an unconditional actor)")
+            cond_dim = getattr(observation_encoder, "out_features", None) or (math.prod(self.obs_shape) if self.obs_shape != (0,) else 0)
+            denoiser = make_denoiser(denoiser_type, self.action_numel, cond_dim, **(denoiser_kwargs or {}))
+        self.denoiser = denoiser
+        self.observation_encoder = observation_encoder
+        self.schedule = make_schedule(schedule)
+        self.prediction = prediction
+        get_sampler(solver)  # validates the name
+        self.solver = solver
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        self.num_steps = int(num_steps)
+        self.time_spacing = time_spacing
+        self.clip_denoised = clip_denoised
+        self.num_extra_steps = int(num_extra_steps)
+        self.temperature = float(temperature)
+
+        if spec is not None and not isinstance(spec, Composite):
+            spec = Composite({self.out_keys[0]: spec})
+        self._spec = spec
+        leaf = spec[self.out_keys[0]] if spec is not None else None
+        if isinstance(leaf, Bounded):
+            action_low, action_high = leaf.space.low, leaf.space.high
+        self.register_buffer("action_low", None if action_low is None else self._bound(action_low))
+        self.register_buffer("action_high", None if action_high is None else self._bound(action_high))
+
+    # --- helpers -----------------------------------------------------------------------------
+
+    def _bound(self, value) -> torch.Tensor:
+        b = torch.as_tensor(value, dtype=torch.float32)
+        return b.expand(self.action_shape).reshape(-1).clone()
+
+    @property
+    def spec(self):
+        return self._spec
+
+    def _flat_action(self, a: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
+        n = len(self.action_shape)
+        if tuple(a.shape[a.ndim - n:]) != self.action_shape:
+            raise ValueError(f"action must end with shape {self.action_shape}, got {tuple(a.shape)}")
+        batch = a.shape[: a.ndim - n]
+        return a.reshape(-1, self.action_numel), batch
+
+    def encode(self, observation: torch.Tensor | None) -> tuple[torch.Tensor | None, torch.Size]:
+        """The denoiser's condition ``[B, cond_dim]`` and the batch shape of ``observation``."""
+        if observation is None:
+            return None, torch.Size([])
+        if not torch.is_floating_point(observation):
+            raise ValueError(f"observation must be a floating-point tensor, got dtype {observation.dtype}")
+        if self.observation_encoder is not None:
+            obs = self.observation_encoder(observation)
+            return obs.reshape(-1, obs.shape[-1]), obs.shape[:-1]
+        if self.obs_shape is None:  # custom denoiser without obs_dim: flatten the last dim only
+            return observation.reshape(-1, observation.shape[-1]), observation.shape[:-1]
+        n = len(self.obs_shape)
+        if tuple(observation.shape[observation.ndim - n:]) != self.obs_shape:
+            raise ValueError(f"observation must end with shape {self.obs_shape}, got {tuple(observation.shape)}")
+        batch = observation.shape[: observation.ndim - n]
+        return observation.reshape(-1, math.prod(self.obs_shape)), batch
+
+    def _times(self, t, batch_numel, ref) -> torch.Tensor:
+        t = torch.as_tensor(t, dtype=ref.dtype, device=ref.device)
+        return t.expand(batch_numel) if t.numel() == 1 else t.reshape(batch_numel)
+
+    def model_output(self, noisy_flat: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
+        """Raw backbone output on flattened actions ``[B, D]``, times ``[B]`` and conditions ``[B, C]``."""
+        return self.denoiser(noisy_flat, t, cond)
+
+    def eps_from_condition(self, noisy_flat, t, cond):
+        """Predicted noise on flattened inputs, whatever the head predicts."""
+        out = self.model_output(noisy_flat, t, cond)
+        return out if self.prediction == "epsilon" else eps_from_x0(out, noisy_flat, t, self.schedule)
+
+    def x0_from_condition(self, noisy_flat, t, cond):
+        """Predicted clean action on flattened inputs, whatever the head predicts."""
+        out = self.model_output(noisy_flat, t, cond)
+        if self.prediction == "sample":
+            return out
+        alpha, sigma = self.schedule.alpha_sigma(t)
+        return (noisy_flat - sigma.unsqueeze(-1) * out) / alpha.unsqueeze(-1)
+
+    # --- public API --------------------------------------------------------------------------
+
+    def add_noise(self, action: torch.Tensor, t: torch.Tensor, noise: torch.Tensor | None = None):
+        """Forward process ``a_t = alpha_t a + sigma_t eps``; returns ``(noisy_action, noise)``."""
+        if noise is None:
+            noise = torch.randn_like(action)
+        t = torch.as_tensor(t, dtype=action.dtype, device=action.device)
+        if 0 < t.ndim < action.ndim:  # one time per sample: broadcast over the action dims
+            t = t.reshape(t.shape + (1,) * (action.ndim - t.ndim))
+        return self.schedule.alpha(t) * action + self.schedule.sigma(t) * noise, noise
+
+    def _call(self, fn, noisy_action, t, observation):
+        flat, batch = self._flat_action(noisy_action)
+        cond, _ = self.encode(observation)
+        out = fn(flat, self._times(t, flat.shape[0], flat), cond)
+        return out.reshape(noisy_action.shape)
+
+    def predict_noise(self, noisy_action: torch.Tensor, t, observation: torch.Tensor | None) -> torch.Tensor:
+        """``eps_theta(a_t, s, t)``, same shape as ``noisy_action``."""
+        return self._call(self.eps_from_condition, noisy_action, t, observation)
+
+    def denoise(self, noisy_action: torch.Tensor, t, observation: torch.Tensor | None) -> torch.Tensor:
+        """The predicted clean action ``a0_hat(a_t, s, t)``, same shape as ``noisy_action``."""
+        return self._call(self.x0_from_condition, noisy_action, t, observation)
+
+    def x0_fn(self, cond: torch.Tensor | None, clip: bool | None = None):
+        """``(x, t) -> a0_hat`` for the samplers, conditioned on ``cond`` and clipped to the bounds."""
+        fn = lambda x, t: self.x0_from_condition(x, t, cond)  # noqa: E731
+        clip = self.clip_denoised if clip is None else clip
+        return clipped(fn, self.action_low, self.action_high) if clip else fn
+
+    def initial_noise(self, shape, *, device=None, dtype=torch.float32, generator: torch.Generator | None = None,
+                      temperature: float | None = None) -> torch.Tensor:
+        """``N(0, temperature^2 I)`` under ExplorationType.RANDOM (or unset), zeros otherwise."""
+        mode = exploration_type()
+        if mode not in (None, ExplorationType.RANDOM):
+            return torch.zeros(shape, device=device, dtype=dtype)
+        temperature = self.temperature if temperature is None else temperature
+        return temperature * torch.randn(shape, device=device, dtype=dtype, generator=generator)
+
+    def _time_grid(self, num_steps: int, dtype, device) -> torch.Tensor:
+        """The solver's time grid, built once per (schedule, steps, spacing, dtype, device): its
+        float64 construction cost more than a small-batch denoiser call. Read-only."""
+        key = (self.schedule, num_steps, self.time_spacing, dtype, device)
+        cache = self.__dict__.setdefault("_time_grid_cache", {})
+        if key not in cache:
+            cache[key] = self.schedule.time_grid(num_steps, spacing=self.time_spacing, dtype=dtype, device=device)
+        return cache[key]
+
+    def sample(self, observation: torch.Tensor | None, noise: torch.Tensor | None = None, *,
+               num_samples: int | None = None, solver: str | None = None, num_steps: int | None = None,
+               temperature: float | None = None, generator: torch.Generator | None = None,
+               return_trajectory: bool = False):
+        """Actions for ``observation`` (batch shape ``S``): ``[*S, *action_shape]``, or ``[*S, N, ...]``
+        with ``num_samples=N`` candidates per state. ``noise`` (flattened to ``[-1, D]`` in that
+        order) replaces the initial latent. With ``return_trajectory=True`` also returns the
+        solver's :class:`~torchrl_cdp.diffusion.SamplerTrajectory` (flattened actions)."""
+        cond, batch = self.encode(observation)
+        if cond is not None and num_samples is not None:
+            cond = cond.repeat_interleave(num_samples, dim=0)
+        n = cond.shape[0] if cond is not None else (num_samples or 1)
+        ref = self.action_low if self.action_low is not None else next(self.denoiser.parameters())
+        if noise is None:
+            x = self.initial_noise((n, self.action_numel), device=ref.device, dtype=ref.dtype,
+                                   generator=generator, temperature=temperature)
+        else:
+            x = noise.reshape(-1, self.action_numel)
+            if x.shape[0] != n:
+                raise ValueError(f"noise holds {x.shape[0]} latents of size {self.action_numel}, expected {n}")
+        solver = solver or self.solver
+        sampler = get_sampler(solver)
+        ts = self._time_grid(num_steps or self.num_steps, x.dtype, x.device)
+        ts = ts.clone() if return_trajectory else ts  # the trajectory hands ts to the caller
+        x0_fn = self.x0_fn(cond)
+        # DDPM draws noise at every step: seed it with ``generator``, and keep it off outside RANDOM
+        # exploration so that DETERMINISTIC sampling is deterministic for every solver
+        extra = {}
+        if solver == "ddpm":
+            extra = {"generator": generator, "noise": exploration_type() in (None, ExplorationType.RANDOM)}
+        out = sampler(x0_fn, x, ts, self.schedule, return_trajectory=return_trajectory, **extra)
+        x, traj = out if return_trajectory else (out, None)
+        if self.num_extra_steps:
+            x = diffusion_x_steps(x0_fn, x, ts[-1], self.num_extra_steps)
+        if self.action_low is not None or self.action_high is not None:
+            x = x.clamp(min=self.action_low, max=self.action_high)
+        shape = tuple(batch) + ((num_samples,) if num_samples is not None else ()) + self.action_shape
+        x = x.reshape(shape)
+        return (x, traj) if return_trajectory else x
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.in_keys[0], None)
+        if observation is None and self.obs_shape != (0,):
+            raise KeyError(f"ContractiveDiffusionActor expected key {self.in_keys[0]!r} in the input tensordict, "
+                           f"found keys {list(tensordict.keys(True, True))}")
+        if observation is None:  # unconditional: one action per entry of the tensordict's batch
+            batch = tensordict.batch_size
+            action = self.sample(None, num_samples=batch.numel()).reshape(*batch, *self.action_shape)
+        else:
+            action = self.sample(observation)
+        tensordict.set(self.out_keys[0], action)
+        return tensordict

@@ -1,0 +1,56 @@
+"""Exponential moving average of a module's weights, for evaluation (EDP/DBC use decay 0.995).
+
+Example:
+    >>> import torch
+    >>> from torchrl_cdp.modules import EMA
+    >>> net = torch.nn.Linear(2, 2)
+    >>> ema = EMA(net, decay=0.9)
+    >>> with torch.no_grad():
+    ...     _ = net.weight.add_(1.0)
+    >>> ema.update()
+    >>> bool(torch.allclose(ema.module.weight, net.weight - 0.9))
+    True
+"""
+from __future__ import annotations
+
+import copy
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+__all__ = ["EMA"]
+
+
+class EMA(nn.Module):
+    """``ema = decay * ema + (1 - decay) * source``, applied every ``update_every`` calls after
+    ``update_after_step`` calls (before that the copy just follows the source).
+
+    ``ema.module`` is a frozen deep copy of the source, ready to act (e.g. in ``env.rollout``);
+    ``state_dict`` holds that copy and the update counter, not the source.
+    """
+
+    def __init__(self, module: nn.Module, decay: float = 0.995, *, update_after_step: int = 0, update_every: int = 1):
+        super().__init__()
+        if not 0.0 <= decay <= 1.0:
+            raise ValueError(f"EMA decay must be in [0, 1], got {decay}")
+        if update_every < 1:
+            raise ValueError(f"update_every must be >= 1, got {update_every}")
+        self.decay, self.update_after_step, self.update_every = float(decay), int(update_after_step), int(update_every)
+        self._source = [module]  # a list, so the source is not registered as a submodule
+        self.module = copy.deepcopy(module).requires_grad_(False)
+        self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
+
+    @torch.no_grad()
+    def update(self) -> None:
+        source = TensorDict.from_module(self._source[0])
+        target = TensorDict.from_module(self.module)
+        n = int(self.num_updates)
+        self.num_updates += 1
+        if n < self.update_after_step:
+            target.update_(source)
+        elif (n - self.update_after_step) % self.update_every == 0:
+            target.apply(lambda e, s: e.lerp_(s, 1.0 - self.decay) if e.is_floating_point() else e.copy_(s), source)
+
+    def forward(self, *args, **kwargs):
+        return self.module(*args, **kwargs)

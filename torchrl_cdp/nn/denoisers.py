@@ -1,0 +1,118 @@
+"""Denoiser backbones, all called as ``denoiser(noisy_action, t, condition)``.
+
+- ``noisy_action``: ``[B, action_dim]`` (flattened action, or action chunk);
+- ``t``: float diffusion time in ``(0, 1]``, shape ``[B]`` or ``[B, 1]``;
+- ``condition``: ``[B, cond_dim]`` (an observation, or its encoding), or ``None`` when ``cond_dim == 0``.
+
+They return a ``[B, action_dim]`` tensor; whether it is read as the noise or the clean action is
+the actor's ``prediction`` setting, not the backbone's.
+
+Example:
+    >>> import torch
+    >>> from torchrl_cdp.nn import DQLMLPDenoiser
+    >>> net = DQLMLPDenoiser(action_dim=3, cond_dim=5)
+    >>> net(torch.randn(4, 3), torch.rand(4), torch.randn(4, 5)).shape
+    torch.Size([4, 3])
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+__all__ = ["SinusoidalTimeEmbedding", "DQLMLPDenoiser", "ResidualMLPDenoiser", "make_denoiser", "DENOISERS"]
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """Transformer-style sinusoidal features of ``scale * t`` (t in (0, 1], scale 1000 as in DDPM)."""
+
+    def __init__(self, dim: int, scale: float = 1000.0):
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"time embedding dim must be even, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / max(half - 1, 1))
+        self.register_buffer("freqs", freqs, persistent=False)
+        self.scale = scale
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        t = t.reshape(-1, 1) * self.scale
+        args = t * self.freqs
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+def _check_inputs(x, t, cond, action_dim, cond_dim):
+    if x.ndim != 2 or x.shape[-1] != action_dim:
+        raise ValueError(f"noisy_action must have shape [B, {action_dim}], got {tuple(x.shape)}")
+    if t.numel() != x.shape[0]:
+        raise ValueError(f"t must hold one time per sample ({x.shape[0]}), got shape {tuple(t.shape)}")
+    if cond_dim:
+        if cond is None or cond.shape != (x.shape[0], cond_dim):
+            got = None if cond is None else tuple(cond.shape)
+            raise ValueError(f"condition must have shape [{x.shape[0]}, {cond_dim}], got {got}")
+
+
+class DQLMLPDenoiser(nn.Module):
+    """Diffusion-QL's MLP (Wang et al. 2023): time embedding MLP, then 3 x 256 Mish layers on ``[a_t, emb(t), s]``."""
+
+    def __init__(self, action_dim: int, cond_dim: int = 0, hidden_dim: int = 256, num_layers: int = 3,
+                 time_dim: int = 16):
+        super().__init__()
+        self.action_dim, self.cond_dim = action_dim, cond_dim
+        self.time_mlp = nn.Sequential(
+            SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, 2 * time_dim), nn.Mish(),
+            nn.Linear(2 * time_dim, time_dim),
+        )
+        layers, width = [], action_dim + time_dim + cond_dim
+        for _ in range(num_layers):
+            layers += [nn.Linear(width, hidden_dim), nn.Mish()]
+            width = hidden_dim
+        layers.append(nn.Linear(width, action_dim))
+        self.mlp = nn.Sequential(*layers)
+
+    def forward(self, noisy_action: torch.Tensor, t: torch.Tensor, condition: torch.Tensor | None = None):
+        _check_inputs(noisy_action, t, condition, self.action_dim, self.cond_dim)
+        parts = [noisy_action, self.time_mlp(t)]
+        if self.cond_dim:
+            parts.append(condition)
+        return self.mlp(torch.cat(parts, dim=-1))
+
+
+class ResidualMLPDenoiser(nn.Module):
+    """DBC's residual MLP ("PearceMlp", Pearce et al. 2023): width 512, GELU, residual layers.
+
+    Each hidden layer sees ``[h / sqrt(2), a_t, emb(t)]`` and adds its output to ``h / sqrt(2)``,
+    as in the DBC code; about 0.8M parameters at the defaults for Robomimic sizes.
+    """
+
+    def __init__(self, action_dim: int, cond_dim: int = 0, hidden_dim: int = 512, num_layers: int = 3,
+                 time_dim: int = 128):
+        super().__init__()
+        self.action_dim, self.cond_dim = action_dim, cond_dim
+        self.time_emb = nn.Sequential(SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, time_dim), nn.GELU())
+        self.inp = nn.Linear(action_dim + time_dim + cond_dim, hidden_dim)
+        side = action_dim + time_dim
+        self.layers = nn.ModuleList(nn.Linear(hidden_dim + side, hidden_dim) for _ in range(num_layers - 1))
+        self.out = nn.Linear(hidden_dim + side, action_dim)
+        self.act = nn.GELU()
+
+    def forward(self, noisy_action: torch.Tensor, t: torch.Tensor, condition: torch.Tensor | None = None):
+        _check_inputs(noisy_action, t, condition, self.action_dim, self.cond_dim)
+        side = torch.cat([noisy_action, self.time_emb(t)], dim=-1)
+        first = [side, condition] if self.cond_dim else [side]
+        h = self.act(self.inp(torch.cat(first, dim=-1)))
+        for layer in self.layers:
+            h = h / math.sqrt(2.0)
+            h = h + self.act(layer(torch.cat([h, side], dim=-1)))
+        return self.out(torch.cat([h, side], dim=-1))
+
+
+DENOISERS = {"dql_mlp": DQLMLPDenoiser, "residual_mlp": ResidualMLPDenoiser}
+
+
+def make_denoiser(name: str, action_dim: int, cond_dim: int = 0, **kwargs) -> nn.Module:
+    """Backbone by name: ``"dql_mlp"`` (offline RL default) or ``"residual_mlp"`` (DBC)."""
+    if name not in DENOISERS:
+        raise ValueError(f"unknown denoiser {name!r}; expected one of {sorted(DENOISERS)}")
+    return DENOISERS[name](action_dim=action_dim, cond_dim=cond_dim, **kwargs)

@@ -1,0 +1,91 @@
+"""Pieces shared by the CDP losses: the denoising loss and the contraction term on one batch."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..contraction.losses import DEFAULT_CONTRACTION_TYPE, check_contraction_args, contraction_penalty, penalty_times
+
+__all__ = ["ContractionSettings", "diffusion_loss", "contraction_term"]
+
+
+@dataclass
+class ContractionSettings:
+    """The contraction knobs every CDP loss takes (paper Table 5 names in brackets).
+
+    Attributes:
+        coef: ``gamma``, the weight of the term; 0 computes no Jacobian at all.
+        threshold: ``beta`` (``contr_thr``).
+        contraction_type: penalty name, see :mod:`torchrl_cdp.contraction.losses`.
+        num_power_iterations: ``K`` (``num_pi``).
+        time_fraction: penalise the late ``fraction`` of diffusion time (``contr_steps``; 1 = all).
+        batch_size: penalise only the first ``batch_size`` samples of the batch (cost control).
+        estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
+        num_probes: Hutchinson probes for the matrix-free Frobenius estimators.
+        num_solver_steps: solver steps whose step map ``"step_map"`` bounds.
+    """
+
+    coef: float = 0.0
+    threshold: float = 0.1
+    contraction_type: str = DEFAULT_CONTRACTION_TYPE
+    num_power_iterations: int = 3
+    time_fraction: float = 1.0
+    batch_size: int | None = None
+    estimator: str = "auto"
+    num_probes: int = 1
+    num_solver_steps: int = 15
+
+    def __post_init__(self):
+        if not self.coef >= 0:
+            raise ValueError(f"contraction_coef must be >= 0, got {self.coef}")
+        check_contraction_args(self.contraction_type, self.threshold, self.num_power_iterations,
+                               self.estimator, self.num_probes)
+        if not 0.0 < self.time_fraction <= 1.0:
+            raise ValueError(f"contraction_time_fraction must be in (0, 1], got {self.time_fraction}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ValueError(f"contraction_batch_size must be >= 1 or None, got {self.batch_size}")
+
+
+def _check_finite(name, x):
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} holds non-finite values (NaN or inf); check the dataset and its normalisation")
+
+
+def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | None):
+    """Per-sample denoising loss of ``actor`` on a batch: MSE on the noise (``prediction="epsilon"``)
+    or on the clean action (``"sample"``), averaged over action dimensions.
+
+    Returns ``(loss [B], flat action [B, D], noise, t [B], cond)``; the contraction term reuses them.
+    """
+    flat, batch = actor._flat_action(action)
+    _check_finite("action", flat)
+    if observation is not None:
+        _check_finite("observation", observation)
+    cond, obs_batch = actor.encode(observation)
+    if cond is not None and cond.shape[0] != flat.shape[0]:
+        raise ValueError(f"observation batch {tuple(obs_batch)} does not match action batch {tuple(batch)}")
+    sched = actor.schedule
+    t = sched.t_eps + (sched.t_max - sched.t_eps) * torch.rand(flat.shape[0], device=flat.device, dtype=flat.dtype)
+    noise = torch.randn_like(flat)
+    noisy, _ = actor.add_noise(flat, t, noise)
+    out = actor.model_output(noisy, t, cond)
+    target = noise if actor.prediction == "epsilon" else flat
+    loss = (out - target).pow(2).mean(-1)
+    return loss.reshape(batch), flat, noise, t, cond
+
+
+def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond, settings: ContractionSettings):
+    """Per-sample contraction loss ``[b]`` and ``lambda_max`` ``[b]`` on the first ``settings.batch_size``
+    samples, at times mapped into the penalised window, with the same data and noise."""
+    b = flat.shape[0] if settings.batch_size is None else min(settings.batch_size, flat.shape[0])
+    flat, noise, t = flat[:b], noise[:b], t[:b]
+    cond = cond[:b] if cond is not None else None
+    tc = penalty_times(t, settings.time_fraction, actor.schedule.t_eps)
+    noisy, _ = actor.add_noise(flat, tc, noise)
+    return contraction_penalty(
+        lambda a: actor.eps_from_condition(a, tc, cond), noisy, tc, actor.schedule,
+        contraction_type=settings.contraction_type, threshold=settings.threshold,
+        num_power_iterations=settings.num_power_iterations, estimator=settings.estimator,
+        num_probes=settings.num_probes, num_solver_steps=settings.num_solver_steps,
+    )

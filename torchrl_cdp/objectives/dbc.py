@@ -1,0 +1,137 @@
+"""``DBCLoss``: diffusion behaviour cloning (Pearce et al. 2023) with the CDP contraction term."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+
+from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
+from .common import ContractionSettings, contraction_term, diffusion_loss
+
+__all__ = ["DBCLoss"]
+
+
+class DBCLoss(LossModule):
+    """Denoising loss plus ``contraction_coef * L_c`` (paper eq. 8) for a :class:`ContractiveDiffusionActor`.
+
+    Args:
+        actor_network: the :class:`~torchrl_cdp.ContractiveDiffusionActor` to train.
+
+    Keyword Args:
+        contraction_coef: ``gamma`` (0 = plain DBC; no Jacobian is computed).
+        contraction_threshold: ``beta``.
+        contraction_type: one of :data:`torchrl_cdp.contraction.CONTRACTION_TYPES`
+            (default :data:`~torchrl_cdp.contraction.DEFAULT_CONTRACTION_TYPE`).
+        num_power_iterations: power-iteration count of the eigen variants.
+        contraction_time_fraction: penalise the late fraction of diffusion time (1 = all).
+        contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
+        contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
+        num_probes: probes of the matrix-free Frobenius estimator.
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks in the input are honoured
+            as in every TorchRL loss (:attr:`loss_mask_key`).
+
+    Returns (``forward``): a TensorDict with ``loss_diffusion``, ``loss_contraction`` (already
+    multiplied by ``contraction_coef``) and detached diagnostics ``lambda_max`` (mean of the
+    penalised operator's ``lambda_max``; NaN when the coefficient is 0) and
+    ``contraction_violation`` (mean unweighted penalty).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_cdp import ContractiveDiffusionActor, DBCLoss
+        >>> actor = ContractiveDiffusionActor(action_dim=2, obs_dim=3)
+        >>> loss_fn = DBCLoss(actor, contraction_coef=1.0)
+        >>> batch = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2)}, [8])
+        >>> out = loss_fn(batch)
+        >>> (out["loss_diffusion"] + out["loss_contraction"]).backward()
+        >>> sorted(out.keys())
+        ['contraction_violation', 'lambda_max', 'loss_contraction', 'loss_diffusion']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by the loss.
+
+        Attributes:
+            action: the clean (dataset) action. Defaults to ``"action"``.
+            observation: the conditioning observation. Defaults to ``"observation"``.
+        """
+
+        action: NestedKey = "action"
+        observation: NestedKey = "observation"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    actor_network: torch.nn.Module
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    out_keys = ["loss_diffusion", "loss_contraction", "lambda_max", "contraction_violation"]
+
+    def __init__(self, actor_network, *, contraction_coef: float = 0.0, contraction_threshold: float = 0.1,
+                 contraction_type: str = DEFAULT_CONTRACTION_TYPE, num_power_iterations: int = 3,
+                 contraction_time_fraction: float = 1.0, contraction_batch_size: int | None = None,
+                 contraction_estimator: str = "auto", num_probes: int = 1, reduction: str = "mean"):
+        self._in_keys = None
+        super().__init__()
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        self.contraction = ContractionSettings(
+            coef=float(contraction_coef), threshold=float(contraction_threshold), contraction_type=contraction_type,
+            num_power_iterations=int(num_power_iterations), time_fraction=float(contraction_time_fraction),
+            batch_size=contraction_batch_size, estimator=contraction_estimator, num_probes=int(num_probes),
+            num_solver_steps=getattr(actor_network, "num_steps", 15),
+        )
+        self.convert_to_functional(actor_network, "actor_network")
+        self.reduction = reduction
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        # no value estimator; refresh in_keys so dispatch reads the renamed keys
+        self._set_in_keys()
+
+    def _set_in_keys(self):
+        self._in_keys = [self.tensor_keys.observation, self.tensor_keys.action]
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        conditioned = getattr(self.actor_network, "obs_shape", None) != (0,)
+        required = (self.tensor_keys.action, self.tensor_keys.observation) if conditioned else (self.tensor_keys.action,)
+        for key in required:
+            if key not in tensordict.keys(True):
+                raise KeyError(f"DBCLoss expected key {key!r} in the input tensordict, found "
+                               f"{sorted(map(str, tensordict.keys(True, True)))}; use loss.set_keys(...) to rename")
+        action = tensordict.get(self.tensor_keys.action)
+        observation = tensordict.get(self.tensor_keys.observation) if conditioned else None
+        settings = self.contraction
+        with self.actor_network_params.to_module(self.actor_network):
+            actor = self.actor_network
+            loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
+            if settings.coef > 0:
+                penalty, lam = contraction_term(actor, flat, noise, t, cond, settings)
+                loss_contr = settings.coef * penalty.mean()
+                lam_mean, violation = lam.mean(), penalty.detach().mean()
+            else:
+                loss_contr = torch.zeros((), device=flat.device)
+                lam_mean = violation = torch.full((), float("nan"), device=flat.device)
+        loss_diff = self._reduce_loss(loss_diff, tensordict)
+        if self.reduction == "sum":
+            loss_contr = loss_contr * flat.shape[0]
+        return TensorDict({
+            "loss_diffusion": loss_diff,
+            "loss_contraction": loss_contr,
+            "lambda_max": lam_mean.detach(),
+            "contraction_violation": violation.detach(),
+        }, batch_size=[])
