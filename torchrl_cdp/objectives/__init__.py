@@ -1,4 +1,5 @@
 from .common import ContractionSettings, contraction_term, diffusion_loss
 from .dbc import DBCLoss
+from .edp import EDPLoss
 
-__all__ = ["ContractionSettings", "DBCLoss", "contraction_term", "diffusion_loss"]
+__all__ = ["ContractionSettings", "DBCLoss", "EDPLoss", "contraction_term", "diffusion_loss"]
