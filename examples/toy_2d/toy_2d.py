@@ -37,7 +37,7 @@ METRICS = ["coverage_error", "min_mode_share", "within_mode_spread", "true_withi
            "distance", "sensitivity", "lambda_step_max", "lambda_eps_max", "step_ms"]
 PRESETS = {
     "quick": dict(coefs=[1.0], seeds=[0], steps=2000),
-    "full": dict(coefs=[0.01, 0.1, 1.0, 10.0], seeds=[0, 1, 2], steps=3000),
+    "full": dict(coefs=[0.01, 0.1, 1.0, 10.0], seeds=[0, 1, 2], steps=1500),
 }
 
 
@@ -203,13 +203,19 @@ def main():
     start = time.time()
     from tqdm.auto import tqdm
 
-    with mp.get_context("spawn").Pool(args.workers) as pool:
-        results = list(tqdm(pool.imap(run_one, cfgs), total=len(cfgs), desc="toy runs"))
-    rows = [r["row"] for r in results]
-    with open(args.out / "results.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    rows, results = [], []
+    with mp.get_context("spawn").Pool(args.workers) as pool, open(args.out / "results.csv", "w", newline="") as f:
+        writer = None
+        # rows are written as runs finish, so an interrupted sweep keeps what it measured
+        for res in tqdm(pool.imap_unordered(run_one, cfgs), total=len(cfgs), desc="toy runs"):
+            results.append(res)
+            rows.append(res["row"])
+            if writer is None:
+                writer = csv.DictWriter(f, fieldnames=list(res["row"]))
+                writer.writeheader()
+            writer.writerow(res["row"])
+            f.flush()
+    results.sort(key=lambda r: "snapshots" not in r)  # the figure runs first, DBC before CDP
     (args.out / "history.json").write_text(json.dumps([{"row": r["row"], "history": r["history"]} for r in results]))
     table = aggregate(rows)
     text = markdown(table)
