@@ -223,8 +223,11 @@ def main():
     print(text)
     plot(results, table, cfgs, args.out)
     print(f"done in {time.time() - start:.0f} s; figures and tables in {args.out}")
-    if any(not math.isfinite(r[m]) for r in rows for m in ("coverage_error", "distance")):
-        raise SystemExit("non-finite metrics in some runs: see results.csv")
+    diverged = sorted({label(r) for r in rows if not math.isfinite(r["distance"])})
+    if diverged:  # a loss that blows up is a result of the study, reported as such
+        print(f"diverged (non-finite actions): {', '.join(diverged)}")
+    if any(not math.isfinite(r["distance"]) for r in rows if label(r) in ("DBC (gamma 0)", DEFAULT_CONTRACTION_TYPE)):
+        raise SystemExit("DBC or the default contraction loss produced non-finite actions: see results.csv")
 
 
 if __name__ == "__main__":

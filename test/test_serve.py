@@ -1,0 +1,411 @@
+"""Policy server tests, on loopback only; every loop is bounded."""
+import http.client
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from torchrl_cdp import ContractiveDiffusionActor
+from torchrl_cdp.data import ObservationNormStats
+from torchrl_cdp.export import export_policy, load_policy
+from torchrl_cdp.serve import (ERROR_CODES, PROTOCOL, PolicyClient, PolicyClientError, PolicyServer,
+                               PolicyServerError, ServeConfigError, check_bind_address, is_loopback, packb, unpackb)
+from torchrl_cdp.serve.__main__ import main, parse_args
+from torchrl_cdp.serve.server import TOKEN_ENV
+
+REPO = Path(__file__).resolve().parents[1]
+OBS, ACT = 17, 6
+LOOPBACK = "127.0.0.1"
+
+
+@pytest.fixture(scope="module")
+def policy_path(tmp_path_factory):
+    torch.manual_seed(0)
+    actor = ContractiveDiffusionActor(ACT, OBS, num_steps=5, action_low=-1.0, action_high=1.0,
+                                      denoiser_kwargs=dict(hidden_dim=64))
+    stats = ObservationNormStats(mean=torch.linspace(-1, 1, OBS), std=torch.linspace(0.5, 2, OBS))
+    path = tmp_path_factory.mktemp("policy") / "policy.safetensors"
+    return export_policy(actor, path, obs_stats=stats, action_scale=(-2.0, 2.0), metadata={"task": "test"})
+
+
+@pytest.fixture(scope="module")
+def policy(policy_path):
+    return load_policy(policy_path)
+
+
+@pytest.fixture(scope="module")
+def server(policy):
+    with PolicyServer(policy, port=0, deterministic=True, log_every_s=0, max_batch=8) as server:
+        yield server
+
+
+class SlowPolicy:
+    """The policy with a delay before every call: makes batching and in-flight states observable."""
+
+    def __init__(self, policy, delay: float):
+        self._policy, self.delay = policy, delay
+
+    def __getattr__(self, name):
+        return getattr(self._policy, name)
+
+    def act(self, *args, **kwargs):
+        time.sleep(self.delay)
+        return self._policy.act(*args, **kwargs)
+
+
+def _expected(policy, obs):
+    return policy.act(np.asarray(obs, dtype=np.float32), deterministic=True)
+
+
+def _wait_for(condition, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.01)
+
+
+def test_protocol_encoding():
+    arrays = [np.arange(6).astype(d).reshape(2, 3) for d in (np.float32, np.float64, np.int64, np.uint8, np.bool_)]
+    arrays.append(np.arange(3, dtype=">f4"))
+    for array in arrays:
+        decoded = unpackb(packb({"x": array}))["x"]
+        assert decoded.dtype == array.dtype and np.array_equal(decoded, array)
+    # OpenPI's msgpack_numpy layout (bytes keys), read by our decoder
+    openpi = msgpack.packb({"observation": {b"__ndarray__": True, b"data": np.ones(2, np.float32).tobytes(),
+                                            b"dtype": "<f4", b"shape": (2,)}}, use_bin_type=True)
+    assert np.array_equal(unpackb(openpi)["observation"], np.ones(2, np.float32))
+    assert unpackb(packb({"s": np.float32(1.5)}))["s"] == np.float32(1.5)
+    with pytest.raises(TypeError, match="numeric dtypes"):
+        packb(np.array([object()]))
+
+
+def test_handshake(server, policy):
+    with PolicyClient(LOOPBACK, server.port) as client:
+        meta = client.metadata
+    assert meta["protocol"] == PROTOCOL and meta["protocol_version"] == 1
+    assert meta["observation"] == {"shape": [OBS], "dtype": "float32"}
+    assert meta["action"]["shape"] == [ACT] and meta["action"]["dtype"] == "float32"
+    np.testing.assert_allclose(meta["action"]["low"], -2.0)
+    assert meta["max_batch"] == 8 and meta["num_steps"] == 5 and meta["policy_format_version"] == 1
+    assert meta["policy_metadata"] == {"task": "test"} and meta["auth"] is False
+
+
+def test_round_trip_matches_the_policy(server, policy):
+    rng = np.random.default_rng(0)
+    with PolicyClient(LOOPBACK, server.port) as client:
+        single = rng.normal(size=OBS) * 3
+        reply = client.infer({"observation": single})
+        assert reply["action"].shape == (ACT,) and reply["action"].dtype == np.float32
+        np.testing.assert_allclose(reply["action"], _expected(policy, single), atol=1e-5)
+        batch = rng.normal(size=(5, OBS))
+        np.testing.assert_allclose(client.infer({"observation": batch})["action"], _expected(policy, batch), atol=1e-5)
+        assert set(reply["server_timing"]) == {"queue_ms", "infer_ms", "total_ms", "batch_rows", "batch_requests"}
+        assert reply["server_timing"]["total_ms"] >= reply["server_timing"]["infer_ms"] > 0
+        samples = client.infer({"observation": batch[:2]}, num_samples=3, deterministic=False)["action"]
+        assert samples.shape == (2, 3, ACT) and np.abs(samples).max() <= 2.0 + 1e-5
+        assert not np.allclose(samples[:, 0], samples[:, 1])  # random latents
+        with pytest.raises(ValueError, match="infer takes"):
+            client.infer({"obs": batch})
+
+
+def test_concurrent_clients_no_lost_or_wrong_replies(server, policy):
+    clients, requests = 4, 25
+    rng = np.random.default_rng(1)
+    # every client sends its own observations (batches of 1 or 2); all expected actions computed upfront
+    plans = [[rng.normal(size=(1 + (j % 3 == 0), OBS)) + 10 * i for j in range(requests)] for i in range(clients)]
+    expected = [[_expected(policy, obs) for obs in plan] for plan in plans]
+    lost, wrong, errors = [0] * clients, [0] * clients, []
+
+    def run(i):
+        try:
+            with PolicyClient(LOOPBACK, server.port, timeout=30) as client:
+                for obs, want in zip(plans[i], expected[i]):
+                    try:
+                        got = client.infer({"observation": obs})["action"]
+                    except (PolicyClientError, PolicyServerError):
+                        lost[i] += 1
+                        continue
+                    wrong[i] += not np.allclose(got, want, atol=1e-5)
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    assert not errors and sum(lost) == 0 and sum(wrong) == 0, (errors, lost, wrong)
+
+
+def test_micro_batching_gathers_concurrent_requests(policy):
+    max_batch, clients = 4, 6
+    slow = SlowPolicy(policy, delay=0.2)
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(clients, OBS))
+    replies = [None] * clients
+    with PolicyServer(slow, port=0, deterministic=True, log_every_s=0, max_batch=max_batch,
+                      batch_window_ms=50) as server:
+        connections = [PolicyClient(LOOPBACK, server.port) for _ in range(clients)]
+
+        def run(i):
+            replies[i] = connections[i].infer({"observation": obs[i]})
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(30)
+        for connection in connections:
+            connection.close()
+        stats = server.stats()
+    timings = [reply["server_timing"] for reply in replies]
+    assert max(t["batch_requests"] for t in timings) >= 2  # one policy call served several requests
+    assert max(t["batch_rows"] for t in timings) <= max_batch and stats["max_batch_rows"] <= max_batch
+    assert stats["batches"] < clients and stats["requests"] == clients
+    for i, reply in enumerate(replies):
+        np.testing.assert_allclose(reply["action"], _expected(policy, obs[i]), atol=1e-5)
+
+
+def _fuzz_cases(rng, max_message_bytes):
+    """Frames the server must refuse with an error reply: (description, frame)."""
+    good = np.zeros(OBS, np.float32)
+
+    def array(data=good.tobytes(), dtype="<f4", shape=(OBS,)):
+        return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": list(shape)}
+
+    def pack(obj):
+        return msgpack.packb(obj, use_bin_type=True)
+
+    cases = [("empty", b""), ("text frame", "hello"), ("nil", pack(None)), ("int", pack(3)), ("list", pack([1, 2])),
+             ("str", pack("observation")), ("empty map", pack({})), ("int key", msgpack.packb({1: 2}, strict_types=False)),
+             ("list observation", pack({"observation": [0.0] * OBS})),
+             ("wrong shape", packb({"observation": np.zeros(OBS + 1, np.float32)})),
+             ("wrong batch shape", packb({"observation": np.zeros((2, 3, OBS), np.float32)})),
+             ("empty batch", packb({"observation": np.zeros((0, OBS), np.float32)})),
+             ("too large batch", packb({"observation": np.zeros((9, OBS), np.float32)})),
+             ("too many samples", packb({"observation": good, "options": {"num_samples": 9}})),
+             ("int dtype", packb({"observation": np.zeros(OBS, np.int32)})),
+             ("complex dtype", pack({"observation": array(np.zeros(OBS, np.complex64).tobytes(), "<c8")})),
+             ("object dtype", pack({"observation": array(b"\0" * 8 * OBS, "|O")})),
+             ("sub-array dtype", pack({"observation": array(dtype="(f8,(100000000,))")})),
+             ("data too short", pack({"observation": array(good.tobytes()[:-1])})),
+             ("huge shape", pack({"observation": array(shape=(10 ** 12, OBS))})),
+             ("negative shape", pack({"observation": array(shape=(-1,))})),
+             ("extra ndarray key", pack({"observation": {**array(), b"extra": 1}})),
+             ("nan", packb({"observation": np.full(OBS, np.nan, np.float32)})),
+             ("inf", packb({"observation": np.full((2, OBS), np.inf)})),
+             ("float64 overflow", packb({"observation": np.full(OBS, 1e300)})),
+             ("unknown key", packb({"observation": good, "action": good})),
+             ("unknown type", packb({"type": "train"})),
+             ("bad options", packb({"observation": good, "options": {"deterministic": "yes"}})),
+             ("unknown option", packb({"observation": good, "options": {"solver": "ddim"}})),
+             ("long request id", packb({"observation": good, "request_id": "x" * 1000})),
+             ("float request id", packb({"observation": good, "request_id": 1.5})),
+             ("deep nesting", b"\x91" * 3000 + b"\xc0"),
+             ("trailing bytes", packb({"observation": good}) + b"\x00"),
+             ("too large", packb({"observation": good, "request_id": 1}) + b"\0" * max_message_bytes)]
+    for n in range(120):  # random bytes, and random bytes after a valid map header
+        noise = rng.integers(0, 256, rng.integers(1, 300), dtype=np.uint8).tobytes()
+        cases.append((f"random {n}", noise if n % 2 else b"\x81\xabobservation" + noise))
+    return cases
+
+
+def test_fuzz_malformed_messages_get_errors_and_the_server_stays_up(policy):
+    max_message_bytes = 4096
+    rng = np.random.default_rng(3)
+    with PolicyServer(policy, port=0, deterministic=True, log_every_s=0, max_batch=8,
+                      max_message_bytes=max_message_bytes) as server:
+        with connect(f"ws://{LOOPBACK}:{server.port}", compression=None, proxy=None) as ws:
+            unpackb(ws.recv(timeout=10))  # handshake
+            for name, frame in _fuzz_cases(rng, max_message_bytes):
+                ws.send(frame)
+                reply = unpackb(ws.recv(timeout=10))
+                assert "error" in reply and reply["error"]["code"] in ERROR_CODES, (name, reply)
+                assert isinstance(reply["error"]["message"], str) and reply["error"]["message"], name
+            ws.send(packb({"observation": np.zeros(OBS, np.float32), "request_id": "after-fuzz"}))
+            reply = unpackb(ws.recv(timeout=10))
+            assert reply["request_id"] == "after-fuzz" and reply["action"].shape == (ACT,)
+            ws.send(packb({"observation": np.zeros((2, OBS)), "request_id": 7, "options": {"num_samples": 9}}))
+            assert unpackb(ws.recv(timeout=10)) == {"request_id": 7, "error": {"code": "batch_too_large", "message": (
+                "request asks for 18 actions (batch 2 x num_samples 9), more than max_batch=8")}}
+        # beyond twice the limit the websocket layer closes the connection (1009); the server stays up
+        with connect(f"ws://{LOOPBACK}:{server.port}", compression=None, proxy=None) as ws:
+            ws.recv(timeout=10)
+            ws.send(b"\0" * (3 * max_message_bytes))
+            with pytest.raises(ConnectionClosed) as info:
+                ws.recv(timeout=10)
+            assert info.value.rcvd.code == 1009
+        with PolicyClient(LOOPBACK, server.port) as client:
+            assert client.infer({"observation": np.zeros(OBS)})["action"].shape == (ACT,)
+            errors = client.stats()["errors"]
+        assert errors["bad_message"] > 50 and errors["message_too_large"] == 1 and errors["non_finite"] == 3
+
+
+def test_client_disconnecting_mid_request(policy):
+    with PolicyServer(SlowPolicy(policy, delay=0.3), port=0, deterministic=True, log_every_s=0) as server:
+        with connect(f"ws://{LOOPBACK}:{server.port}", compression=None, proxy=None) as polite:
+            polite.recv(timeout=10)
+            polite.send(packb({"observation": np.zeros(OBS, np.float32)}))
+            _wait_for(lambda: server.stats()["in_flight"] == 1)
+        # ... and left with a close handshake while the server computes
+        _wait_for(lambda: server.stats()["dropped_replies"] == 1 and server.stats()["in_flight"] == 0)
+        rude = socket.create_connection((LOOPBACK, server.port))  # raw TCP: request, then reset
+        rude.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                     b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+        rude.recv(4096)
+        payload = packb({"observation": np.zeros(OBS, np.float32)})
+        assert len(payload) < 126  # one length byte; mask bit set with a zero mask
+        rude.sendall(bytes([0x82, 0x80 | len(payload)]) + b"\0\0\0\0" + payload)
+        _wait_for(lambda: server.stats()["in_flight"] == 1)
+        rude.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # close = TCP reset
+        rude.close()
+        _wait_for(lambda: server.stats()["in_flight"] == 0 and server.stats()["connections_open"] == 0)
+        assert server.stats()["dropped_replies"] == 2, server.stats()
+        with PolicyClient(LOOPBACK, server.port) as client:
+            obs = np.ones(OBS)
+            np.testing.assert_allclose(client.infer({"observation": obs})["action"], _expected(policy, obs), atol=1e-5)
+        assert server.stats()["connections_open"] == 0
+
+
+def test_token_required_off_loopback(policy, monkeypatch, capsys):
+    for host in ("127.0.0.1", "127.1.2.3", "::1", "[::1]", "localhost"):
+        assert is_loopback(host)
+        check_bind_address(host, None)
+    for host in ("0.0.0.0", "::", "", "192.168.1.10", "example.com"):
+        assert not is_loopback(host)
+        with pytest.raises(ServeConfigError, match="without a token"):
+            check_bind_address(host, None)
+        check_bind_address(host, "secret")
+    with pytest.raises(ServeConfigError, match="refusing to bind to '0.0.0.0' without a token"):
+        PolicyServer(policy, host="0.0.0.0", port=0)  # refused before any socket is opened
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    with pytest.raises(SystemExit) as info:
+        parse_args(["--policy", "unused.safetensors", "--host", "0.0.0.0"])
+    assert info.value.code == 2 and "--token" in capsys.readouterr().err
+    assert parse_args(["--policy", "p", "--host", "0.0.0.0", "--token", "t"]).token == "t"
+    monkeypatch.setenv(TOKEN_ENV, "from-env")
+    assert parse_args(["--policy", "p", "--host", "0.0.0.0"]).token == "from-env"
+    assert main(["--policy", "missing.safetensors"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def _http_get(port, path, token=None):
+    connection = http.client.HTTPConnection(LOOPBACK, port, timeout=10)
+    connection.request("GET", path, headers={"Authorization": f"Bearer {token}"} if token else {})
+    response = connection.getresponse()
+    body = response.read().decode()
+    connection.close()
+    return response.status, body
+
+
+def test_token_mismatch_rejected(policy):
+    with PolicyServer(policy, port=0, token="s3cret", log_every_s=0) as server:
+        for token in (None, "wrong", "s3cret-but-longer"):
+            with pytest.raises(PolicyServerError) as info:
+                PolicyClient(LOOPBACK, server.port, token=token)
+            assert info.value.code == "unauthorized"
+        with PolicyClient(LOOPBACK, server.port, token="s3cret") as client:
+            assert client.metadata["auth"] is True
+            assert client.infer({"observation": np.zeros(OBS)})["action"].shape == (ACT,)
+        openpi_style = {"Authorization": "Api-Key s3cret"}  # what openpi_client's WebsocketClientPolicy sends
+        with connect(f"ws://{LOOPBACK}:{server.port}", additional_headers=openpi_style, compression=None, proxy=None) as ws:
+            assert unpackb(ws.recv(timeout=10))["protocol"] == PROTOCOL
+        assert _http_get(server.port, "/stats")[0] == 401
+        status, body = _http_get(server.port, "/stats", token="s3cret")
+        assert status == 200 and json.loads(body)["requests"] == 1 and json.loads(body)["errors"]["unauthorized"] == 4
+        assert _http_get(server.port, "/healthz") == (200, "ok\n")
+
+
+def test_stats(server):
+    with PolicyClient(LOOPBACK, server.port) as client:
+        before = client.stats()["requests"]
+        for _ in range(3):
+            client.infer({"observation": np.zeros(OBS)})
+        stats = client.stats()
+    assert stats["type"] == "stats" and stats["requests"] == before + 3
+    assert stats["latency_ms"]["count"] >= 3 and 0 < stats["latency_ms"]["p50"] <= stats["latency_ms"]["max"]
+    assert stats["connections_open"] >= 1 and stats["batches"] >= 3
+
+
+def test_clean_shutdown_answers_in_flight_requests(policy):
+    server = PolicyServer(SlowPolicy(policy, delay=0.5), port=0, deterministic=True, log_every_s=0).start()
+    client = PolicyClient(LOOPBACK, server.port)
+    replies = []
+    thread = threading.Thread(target=lambda: replies.append(client.infer({"observation": np.ones(OBS)})))
+    thread.start()
+    _wait_for(lambda: server.stats()["in_flight"] == 1)
+    server.stop()  # what SIGINT / SIGTERM do in the CLI
+    thread.join(10)
+    np.testing.assert_allclose(replies[0]["action"], _expected(policy, np.ones(OBS)), atol=1e-5)
+    with pytest.raises(PolicyClientError, match="closed the connection"):
+        client.infer({"observation": np.ones(OBS)})
+    client.close()
+    assert not server._thread.is_alive()
+    with pytest.raises(PolicyClientError, match="cannot connect"):
+        PolicyClient(LOOPBACK, server.port, timeout=2)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_cli_serves_and_stops_on_signals(policy_path, policy, sig):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env.pop(TOKEN_ENV, None)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_cdp.serve", "--policy", str(policy_path), "--port", "0", "--deterministic",
+         "--num-threads", "1", "--log-every", "0.2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    try:
+        line = process.stdout.readline()  # blocks until the server listens (or exits)
+        assert line.startswith("torchrl_cdp.serve: listening on ws://127.0.0.1:"), (line, process.stderr.read())
+        port = int(line.rsplit(":", 1)[1])
+        with PolicyClient(LOOPBACK, port) as client:
+            obs = np.linspace(-1, 1, OBS)
+            np.testing.assert_allclose(client.infer({"observation": obs})["action"], _expected(policy, obs), atol=1e-5)
+            time.sleep(0.3)  # one periodic log line
+            process.send_signal(sig)
+            assert process.wait(timeout=20) == 0
+        stderr = process.stderr.read()
+        assert "latency p50" in stderr and "shut down cleanly" in stderr, stderr
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        process.stdout.close()
+        process.stderr.close()
+
+
+def test_ipv6_loopback(policy):
+    try:
+        server = PolicyServer(policy, host="::1", port=0, deterministic=True, log_every_s=0).start()
+    except OSError as err:
+        pytest.skip(f"no IPv6 loopback here: {err}")
+    try:
+        assert server.url == f"ws://[::1]:{server.port}"
+        with PolicyClient("::1", server.port) as client:
+            obs = np.zeros(OBS)
+            np.testing.assert_allclose(client.infer({"observation": obs})["action"], _expected(policy, obs), atol=1e-5)
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("module", ["protocol", "server", "client"])
+def test_docstring_examples(module):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(f"torchrl_cdp.serve.{module}"),
+                             optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted > 0 and result.failed == 0

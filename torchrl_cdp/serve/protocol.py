@@ -1,0 +1,219 @@
+"""The wire format of the policy server: msgpack messages with numpy arrays, and their checks.
+
+Arrays are encoded as OpenPI's ``openpi_client.msgpack_numpy`` does, a msgpack map
+``{b"__ndarray__": True, b"data": <raw bytes>, b"dtype": "<f4", b"shape": [..]}`` (C order), so
+that either side can talk to the other's clients with the same packer. Everything here is a
+pure function of bytes and limits; ``PROTOCOL.md`` beside this file is the specification.
+
+Example:
+    >>> import numpy as np
+    >>> from torchrl_cdp.serve.protocol import packb, unpackb
+    >>> unpackb(packb({"observation": np.arange(3, dtype=np.float32)}))["observation"]
+    array([0., 1., 2.], dtype=float32)
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+__all__ = ["PROTOCOL", "PROTOCOL_VERSION", "ERROR_CODES", "ProtocolError", "InferRequest", "packb", "unpackb",
+           "error_message", "parse_request"]
+
+PROTOCOL = "torchrl_cdp.serve"
+PROTOCOL_VERSION = 1
+#: every ``error.code`` a server may answer (PROTOCOL.md, "Errors")
+ERROR_CODES = ("bad_message", "message_too_large", "bad_request", "bad_shape", "bad_dtype", "non_finite",
+               "batch_too_large", "shutting_down", "internal")
+REQUEST_TYPES = ("infer", "metadata", "stats")
+REQUEST_KEYS = {"type", "observation", "request_id", "options"}
+OPTION_KEYS = {"deterministic", "num_samples"}
+MAX_REQUEST_ID_CHARS = 128
+MAX_NDIM = 16
+
+# plain numeric dtypes only (no object, void, structured or sub-array dtypes), either byte order
+_NUMERIC = (np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64,
+            np.float16, np.float32, np.float64)
+_DTYPES = {d.str: d for t in _NUMERIC for d in (np.dtype(t), np.dtype(t).newbyteorder(">"), np.dtype(t).newbyteorder("<"))}
+_FLOAT_KINDS = "f"
+
+
+class ProtocolError(ValueError):
+    """A message the server refuses; ``code`` is one of :data:`ERROR_CODES`."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code, self.message = code, message
+        self.request_id = None
+
+
+def _encode(obj):
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.str not in _DTYPES:
+            raise TypeError(f"cannot encode arrays of dtype {obj.dtype}: the protocol carries numeric dtypes only")
+        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        if obj.dtype.str not in _DTYPES:
+            raise TypeError(f"cannot encode numpy scalars of dtype {obj.dtype}")
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot encode {type(obj).__name__} in a message")
+
+
+def _field(obj: dict, name: str):
+    return obj[name.encode()] if name.encode() in obj else obj.get(name)
+
+
+def _decode(obj: dict):
+    """msgpack object hook: ndarray / numpy-scalar maps back to numpy, checked before any allocation."""
+    if _field(obj, "__ndarray__") is True:
+        if len(obj) != 4:
+            raise ProtocolError("bad_message", "an ndarray map holds exactly __ndarray__, data, dtype and shape")
+        data, dtype, shape = _field(obj, "data"), _field(obj, "dtype"), _field(obj, "shape")
+        if not isinstance(dtype, str) or dtype not in _DTYPES:
+            raise ProtocolError("bad_dtype", f"ndarray dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+        if not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM or not all(
+                type(d) is int and d >= 0 for d in shape):
+            raise ProtocolError("bad_message",
+                                f"ndarray shape must be a list of at most {MAX_NDIM} ints >= 0, got {shape!r}")
+        dtype = _DTYPES[dtype]
+        if not isinstance(data, bytes) or len(data) != math.prod(shape) * dtype.itemsize:
+            size = len(data) if isinstance(data, bytes) else type(data).__name__
+            raise ProtocolError("bad_message", f"ndarray data must be {math.prod(shape) * dtype.itemsize} bytes "
+                                               f"for shape {list(shape)} and dtype {dtype.str}, got {size}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if _field(obj, "__npgeneric__") is True:
+        dtype = _field(obj, "dtype")
+        if len(obj) != 3 or not isinstance(dtype, str) or dtype not in _DTYPES:
+            raise ProtocolError("bad_dtype", f"numpy scalar dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+        try:
+            return _DTYPES[dtype].type(_field(obj, "data"))
+        except (TypeError, ValueError, OverflowError) as err:
+            raise ProtocolError("bad_message", f"bad numpy scalar: {err}") from None
+    return obj
+
+
+def packb(message: Any) -> bytes:
+    """msgpack bytes of ``message`` (dicts, lists, str, numbers, bytes, numpy arrays and scalars)."""
+    return msgpack.packb(message, default=_encode, use_bin_type=True)
+
+
+def unpackb(data: bytes) -> Any:
+    """Inverse of :func:`packb`; raises :class:`ProtocolError` (``bad_message`` / ``bad_dtype``)."""
+    try:
+        return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=True)
+    except ProtocolError:
+        raise
+    except Exception as err:  # msgpack raises ValueError, ExtraData, FormatError, StackError, UnicodeDecodeError ...
+        raise ProtocolError("bad_message", f"not a msgpack message ({type(err).__name__}: {err})") from None
+
+
+def error_message(code: str, message: str, request_id=None) -> dict[str, Any]:
+    """The reply to a refused request."""
+    reply: dict[str, Any] = {"error": {"code": code, "message": message}}
+    if request_id is not None:
+        reply["request_id"] = request_id
+    return reply
+
+
+@dataclass
+class InferRequest:
+    """A checked ``infer`` request: ``observation`` is ``[rows, *obs_shape]`` float32."""
+
+    observation: np.ndarray
+    batched: bool
+    deterministic: bool | None
+    num_samples: int | None
+    request_id: Any = None
+
+    @property
+    def rows(self) -> int:
+        """Actions this request costs the batch: observations x samples."""
+        return self.observation.shape[0] * (self.num_samples or 1)
+
+
+def _request_id(message: dict):
+    request_id = message.get("request_id")
+    if request_id is None:
+        return None
+    if type(request_id) is int and -2 ** 63 <= request_id < 2 ** 63:
+        return request_id
+    if isinstance(request_id, str) and len(request_id) <= MAX_REQUEST_ID_CHARS:
+        return request_id
+    raise ProtocolError("bad_request", f"request_id must be an int64 or a str of at most {MAX_REQUEST_ID_CHARS} chars")
+
+
+def parse_request(data, *, obs_shape: tuple[int, ...], max_batch: int, max_message_bytes: int):
+    """Check one received frame; returns ``(type, request_id, InferRequest | None)``.
+
+    Raises:
+        ProtocolError: with the code and a message naming the key, shape, dtype or limit at fault.
+            Its ``request_id`` attribute holds the request's id when it could be read.
+    """
+    if not isinstance(data, (bytes, bytearray)):
+        raise ProtocolError("bad_message", "messages are msgpack in binary frames, got a text frame")
+    if len(data) > max_message_bytes:
+        raise ProtocolError("message_too_large",
+                            f"message of {len(data)} bytes exceeds max_message_bytes={max_message_bytes}")
+    message = unpackb(bytes(data))
+    if not isinstance(message, dict):
+        raise ProtocolError("bad_message", f"a request is a msgpack map, got {type(message).__name__}")
+    request_id = None
+    try:
+        request_id = _request_id(message)
+        return _parse_map(message, obs_shape=obs_shape, max_batch=max_batch, request_id=request_id)
+    except ProtocolError as err:
+        err.request_id = request_id
+        raise
+
+
+def _parse_map(message: dict, *, obs_shape, max_batch, request_id=None):
+    unknown = set(message) - REQUEST_KEYS
+    if unknown:
+        raise ProtocolError("bad_request",
+                            f"unknown keys {sorted(map(repr, unknown))}; a request has keys {sorted(REQUEST_KEYS)}")
+    kind = message.get("type", "infer")
+    if kind not in REQUEST_TYPES:
+        raise ProtocolError("bad_request", f"type must be one of {list(REQUEST_TYPES)}, got {kind!r}")
+    if kind != "infer":
+        if "observation" in message or "options" in message:
+            raise ProtocolError("bad_request", f"a {kind!r} request carries no observation or options")
+        return kind, request_id, None
+    if "observation" not in message:
+        raise ProtocolError("bad_request", "an infer request needs the key 'observation'")
+    obs = message["observation"]
+    if not isinstance(obs, np.ndarray):
+        raise ProtocolError("bad_request", f"observation must be an ndarray map, got {type(obs).__name__}")
+    if obs.dtype.kind not in _FLOAT_KINDS:
+        raise ProtocolError("bad_dtype", f"observation must be float16/float32/float64, got {obs.dtype}")
+    n = len(obs_shape)
+    if obs.shape == tuple(obs_shape):
+        batched = False
+    elif obs.ndim == n + 1 and obs.shape[1:] == tuple(obs_shape):
+        batched = True
+    else:
+        raise ProtocolError("bad_shape", f"observation must have shape {list(obs_shape)} or [batch, "
+                                         f"{', '.join(map(str, obs_shape))}], got {list(obs.shape)}")
+    with np.errstate(over="ignore"):  # float64 beyond float32's range becomes inf, refused below
+        obs = obs.astype(np.float32).reshape((-1, *obs_shape))
+    if obs.shape[0] == 0:
+        raise ProtocolError("bad_shape", "observation batch is empty")
+    if not np.isfinite(obs).all():
+        raise ProtocolError("non_finite", "observation holds NaN or infinite values (after conversion to float32)")
+    options = message.get("options") or {}
+    if not isinstance(options, dict) or set(options) - OPTION_KEYS:
+        raise ProtocolError("bad_request", f"options must be a map with keys among {sorted(OPTION_KEYS)}, got {options!r}")
+    deterministic = options.get("deterministic")
+    if deterministic is not None and not isinstance(deterministic, bool):
+        raise ProtocolError("bad_request", f"options.deterministic must be a bool or nil, got {deterministic!r}")
+    num_samples = options.get("num_samples")
+    if num_samples is not None and (type(num_samples) is not int or num_samples < 1):
+        raise ProtocolError("bad_request", f"options.num_samples must be an int >= 1 or nil, got {num_samples!r}")
+    request = InferRequest(obs, batched, deterministic, num_samples, request_id)
+    if request.rows > max_batch:
+        raise ProtocolError("batch_too_large", f"request asks for {request.rows} actions (batch {obs.shape[0]} x "
+                                               f"num_samples {num_samples or 1}), more than max_batch={max_batch}")
+    return kind, request_id, request

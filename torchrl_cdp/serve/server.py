@@ -1,0 +1,465 @@
+"""Websocket policy server with micro-batching (protocol: ``PROTOCOL.md`` beside this file).
+
+One asyncio loop owns the sockets; one worker thread runs the policy. Requests that arrive
+within ``batch_window_ms`` of the oldest waiting one (and any that queued while the previous
+batch ran) are stacked into one :meth:`DeployedPolicy.act` call of at most ``max_batch`` actions,
+and the actions are scattered back to their connections.
+
+Example:
+    >>> from torchrl_cdp import ContractiveDiffusionActor
+    >>> from torchrl_cdp.export import DeployedPolicy
+    >>> from torchrl_cdp.serve import PolicyClient, PolicyServer
+    >>> policy = DeployedPolicy(ContractiveDiffusionActor(2, 3, num_steps=3))
+    >>> with PolicyServer(policy, port=0, deterministic=True) as server:   # a background thread
+    ...     with PolicyClient("127.0.0.1", server.port) as client:
+    ...         reply = client.infer({"observation": [0.0, 1.0, 2.0]})
+    >>> reply["action"].shape, sorted(reply["server_timing"])
+    ((2,), ['batch_requests', 'batch_rows', 'infer_ms', 'queue_ms', 'total_ms'])
+"""
+from __future__ import annotations
+
+import asyncio
+import hmac
+import http
+import ipaddress
+import json
+import logging
+import math
+import threading
+import time
+from collections import Counter, deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+
+from ..checkpoint import _package_version
+from .protocol import PROTOCOL, PROTOCOL_VERSION, InferRequest, ProtocolError, error_message, packb, parse_request
+
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_MAX_BATCH", "DEFAULT_MAX_MESSAGE_BYTES", "TOKEN_ENV",
+           "PolicyServer", "ServeConfigError", "check_bind_address", "is_loopback"]
+
+logger = logging.getLogger("torchrl_cdp.serve")
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8000
+DEFAULT_MAX_BATCH = 32
+DEFAULT_MAX_MESSAGE_BYTES = 4 * 2 ** 20
+#: environment variable read for the token when ``--token`` is not given (keeps it out of ``ps``)
+TOKEN_ENV = "TORCHRL_CDP_SERVE_TOKEN"
+_LATENCY_WINDOW = 10_000  # requests kept for the percentiles of the stats
+
+
+class ServeConfigError(ValueError):
+    """The server refuses to start with these settings; the message says which and why."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names only this machine: ``localhost`` or a loopback IP (127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a host name, "" or "0.0.0.0"-like wildcards are not provably local
+        return False
+
+
+def check_bind_address(host: str, token: str | None) -> None:
+    """Refuse a non-loopback ``host`` without a shared ``token`` (anyone on the network could act).
+
+    Raises:
+        ServeConfigError: ``host`` is not loopback and ``token`` is empty.
+    """
+    if not is_loopback(host) and not token:
+        raise ServeConfigError(
+            f"refusing to bind to {host!r} without a token: a non-loopback address exposes the policy to the "
+            f"network; pass --token (or set {TOKEN_ENV}) so clients must authenticate, or bind to 127.0.0.1"
+        )
+
+
+@dataclass
+class _Pending:
+    request: InferRequest
+    future: asyncio.Future
+    received: float  # time.perf_counter() when the frame arrived
+
+
+class _Stats:
+    """Counters and a rolling latency window, read by the stats request, ``/stats`` and the log."""
+
+    def __init__(self):
+        self.started = time.monotonic()
+        self.requests = self.batches = self.batch_rows = self.max_batch_rows = self.dropped = 0
+        self.connections_open = self.connections_total = 0
+        self.errors: Counter[str] = Counter()
+        self.latencies: deque[float] = deque(maxlen=_LATENCY_WINDOW)
+        self.since_log: list[float] = []
+
+    def record(self, total_ms: float) -> None:
+        self.requests += 1
+        self.latencies.append(total_ms)
+        self.since_log.append(total_ms)
+
+    @staticmethod
+    def percentiles(values) -> dict[str, float]:
+        if not len(values):
+            return {"count": 0}
+        v = np.asarray(values)
+        return {"count": int(v.size), "mean": float(v.mean()), "p50": float(np.percentile(v, 50)),
+                "p90": float(np.percentile(v, 90)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "uptime_s": time.monotonic() - self.started,
+            "requests": self.requests,
+            "errors": dict(self.errors),
+            "dropped_replies": self.dropped,
+            "batches": self.batches,
+            "mean_batch_rows": self.batch_rows / self.batches if self.batches else 0.0,
+            "max_batch_rows": self.max_batch_rows,
+            "connections_open": self.connections_open,
+            "connections_total": self.connections_total,
+            "latency_ms": self.percentiles(self.latencies),
+        }
+
+
+class PolicyServer:
+    """Serve a :class:`~torchrl_cdp.export.DeployedPolicy` over websockets, micro-batching requests.
+
+    Args:
+        policy: the policy (``load_policy(path)``); it maps raw observations to raw actions.
+
+    Keyword Args:
+        host / port: where to listen; ``port=0`` picks a free port (read :attr:`port`). A
+            non-loopback host needs ``token``.
+        token: shared secret clients send as ``Authorization: Bearer <token>`` (or OpenPI's
+            ``Api-Key <token>``); ``None`` on loopback accepts every local client.
+        max_batch: most actions (observations x samples) per policy call, and per request.
+        max_message_bytes: largest request answered; frames up to twice that are read and refused
+            with an error reply, larger ones close the connection (code 1009).
+        batch_window_ms: how long the oldest queued request waits for company before its batch runs.
+        deterministic: default sampling mode of requests that do not choose (see ``DeployedPolicy``).
+        log_every_s: seconds between latency log lines (``logging`` at INFO); ``0`` turns them off.
+        drain_timeout_s: on shutdown, how long in-flight requests are waited for.
+
+    Use ``await server.serve()`` in a running loop (stops on :meth:`request_stop`), or
+    ``with PolicyServer(...) as server:`` / :meth:`start` / :meth:`stop` for a background thread.
+    """
+
+    def __init__(self, policy, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, token: str | None = None,
+                 max_batch: int = DEFAULT_MAX_BATCH, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 batch_window_ms: float = 2.0, deterministic: bool | None = None, log_every_s: float = 30.0,
+                 drain_timeout_s: float = 10.0):
+        check_bind_address(host, token)
+        if not (isinstance(max_batch, int) and max_batch >= 1):
+            raise ServeConfigError(f"max_batch must be an int >= 1, got {max_batch!r}")
+        if not (isinstance(max_message_bytes, int) and max_message_bytes >= 1024):
+            raise ServeConfigError(f"max_message_bytes must be an int >= 1024, got {max_message_bytes!r}")
+        if not (math.isfinite(batch_window_ms) and batch_window_ms >= 0):
+            raise ServeConfigError(f"batch_window_ms must be a finite number >= 0, got {batch_window_ms!r}")
+        self.policy = policy
+        self.host, self.token = host, token or None
+        self.max_batch, self.max_message_bytes = max_batch, max_message_bytes
+        self.batch_window_s = batch_window_ms / 1000.0
+        self.deterministic = deterministic
+        self.log_every_s, self.drain_timeout_s = log_every_s, drain_timeout_s
+        self._requested_port = port
+        self.port: int | None = None
+        self.metadata = self._make_metadata()
+        self._stats = _Stats()
+        self._pending: deque[_Pending] = deque()
+        self._in_flight = 0
+        self._draining = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._thread_error: BaseException | None = None
+
+    def _make_metadata(self) -> dict[str, Any]:
+        low, high = self.policy.action_low, self.policy.action_high
+        actor = self.policy.actor
+        return {
+            "type": "metadata",
+            "protocol": PROTOCOL,
+            "protocol_version": PROTOCOL_VERSION,
+            "torchrl_cdp_version": _package_version(),
+            "policy_format_version": self.policy.format_version,
+            "policy_library_version": self.policy.library_version,
+            "observation": {"shape": list(self.policy.observation_shape), "dtype": "float32"},
+            "action": {"shape": list(self.policy.action_shape), "dtype": "float32",
+                       "low": None if low is None else low.cpu().numpy().astype(np.float32),
+                       "high": None if high is None else high.cpu().numpy().astype(np.float32)},
+            "max_batch": self.max_batch,
+            "max_message_bytes": self.max_message_bytes,
+            "solver": actor.solver,
+            "num_steps": actor.num_steps,
+            "deterministic": self.deterministic,
+            "auth": self.token is not None,
+            "policy_metadata": self.policy.metadata,
+        }
+
+    # --- public ----------------------------------------------------------------------------------
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    def stats(self) -> dict[str, Any]:
+        """Counters since start and latency percentiles (ms) of the last 10000 requests."""
+        return {**self._stats.summary(), "in_flight": self._in_flight, "queued": len(self._pending)}
+
+    def request_stop(self) -> None:
+        """Ask a running server to shut down (thread- and signal-safe): answer in-flight requests, close
+        connections with code 1001, return from :meth:`serve`."""
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+
+    async def serve(self) -> None:
+        """Listen until :meth:`request_stop`, then drain and close."""
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self._wakeup = asyncio.Event()
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="torchrl_cdp.serve.policy")
+        server = await serve(
+            self._handle, self.host, self._requested_port, process_request=self._process_request,
+            compression=None,  # arrays of floats barely compress; deflate would only add latency
+            origins=[None],  # browsers always send Origin: refuse web pages talking to a local server
+            max_size=2 * self.max_message_bytes, max_queue=4, ping_interval=20, ping_timeout=20,
+        )
+        self.port = server.sockets[0].getsockname()[1]
+        batcher = asyncio.create_task(self._batch_loop(executor))
+        reporter = asyncio.create_task(self._report_loop()) if self.log_every_s > 0 else None
+        logger.info("serving %s on %s (observation %s -> action %s, max_batch %d, window %.1f ms, auth %s)",
+                    type(self.policy).__name__, self.url, list(self.policy.observation_shape),
+                    list(self.policy.action_shape), self.max_batch, 1000 * self.batch_window_s,
+                    "token" if self.token else "none (loopback)")
+        self._ready.set()
+        try:
+            await self._stop.wait()
+        finally:
+            await self._shutdown(server, batcher, reporter, executor)
+
+    def start(self, timeout: float = 30.0) -> PolicyServer:
+        """Run :meth:`serve` in a daemon thread; returns once it listens (``port`` is then set)."""
+        if self._thread is not None:
+            raise RuntimeError("this PolicyServer was already started")
+
+        def target():
+            try:
+                asyncio.run(self.serve())
+            except BaseException as err:  # noqa: BLE001 - handed to start() / stop()
+                self._thread_error = err
+                self._ready.set()
+
+        self._thread = threading.Thread(target=target, name="torchrl_cdp.serve", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout):
+            raise TimeoutError(f"policy server did not start listening within {timeout} s")
+        if self._thread_error is not None:
+            raise self._thread_error
+        return self
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop a server started with :meth:`start` and wait for its thread."""
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise TimeoutError(f"policy server did not stop within {timeout} s")
+
+    def __enter__(self) -> PolicyServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # --- connections -----------------------------------------------------------------------------
+
+    def _token_ok(self, header: str | None) -> bool:
+        scheme, _, value = (header or "").partition(" ")
+        # "Api-Key" is the scheme OpenPI's WebsocketClientPolicy(api_key=...) sends
+        return scheme.lower() in ("bearer", "api-key") and hmac.compare_digest(value.strip().encode(), self.token.encode())
+
+    def _process_request(self, connection: ServerConnection, request):
+        path = request.path.split("?", 1)[0]
+        if path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "ok\n")
+        if self.token is not None and not self._token_ok(request.headers.get("Authorization")):
+            self._stats.errors["unauthorized"] += 1
+            response = connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                          "missing or wrong token: send the header 'Authorization: Bearer <token>'\n")
+            response.headers["WWW-Authenticate"] = "Bearer"
+            return response
+        if path == "/stats":
+            response = connection.respond(http.HTTPStatus.OK, json.dumps(self.stats()) + "\n")
+            response.headers["Content-Type"] = "application/json"
+            return response
+        return None
+
+    async def _handle(self, connection: ServerConnection) -> None:
+        self._stats.connections_open += 1
+        self._stats.connections_total += 1
+        try:
+            await connection.send(packb(self.metadata))
+            async for data in connection:
+                received = time.perf_counter()
+                self._in_flight += 1
+                try:
+                    try:
+                        reply = packb(await self._answer(data, received))
+                    except Exception as err:  # noqa: BLE001 - a bug answering one request must not end the connection
+                        logger.exception("failed to answer a request")
+                        self._stats.errors["internal"] += 1
+                        reply = packb(error_message("internal", f"{type(err).__name__}: {err}"))
+                    await connection.send(reply)
+                except ConnectionClosed:
+                    self._stats.dropped += 1  # the client left before its reply
+                    raise
+                finally:
+                    self._in_flight -= 1
+        except ConnectionClosed:
+            pass
+        finally:
+            self._stats.connections_open -= 1
+
+    async def _answer(self, data, received: float) -> dict[str, Any]:
+        if self._draining:
+            self._stats.errors["shutting_down"] += 1
+            return error_message("shutting_down", "the server is shutting down; reconnect to its replacement")
+        try:
+            kind, request_id, request = parse_request(data, obs_shape=tuple(self.policy.observation_shape),
+                                                      max_batch=self.max_batch, max_message_bytes=self.max_message_bytes)
+        except ProtocolError as err:
+            self._stats.errors[err.code] += 1
+            return error_message(err.code, err.message, err.request_id)
+        with_id = {} if request_id is None else {"request_id": request_id}
+        if kind == "metadata":
+            return {**self.metadata, **with_id}
+        if kind == "stats":
+            return {"type": "stats", **self.stats(), **with_id}
+        future = self._loop.create_future()
+        self._pending.append(_Pending(request, future, received))
+        self._wakeup.set()
+        outcome = await future
+        if "error" in outcome:
+            return {**outcome, **with_id}
+        action = outcome["action"] if request.batched else outcome["action"][0]
+        timing = {**outcome["timing"], "total_ms": 1000 * (time.perf_counter() - received)}
+        self._stats.record(timing["total_ms"])
+        return {"action": action, "server_timing": timing, **with_id}
+
+    # --- batching --------------------------------------------------------------------------------
+
+    def _pending_rows(self) -> int:
+        return sum(p.request.rows for p in self._pending)
+
+    async def _batch_loop(self, executor: ThreadPoolExecutor) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            while not self._pending:
+                if self._stop.is_set() and self._in_flight == 0:
+                    return
+                self._wakeup.clear()
+                try:
+                    await asyncio.wait_for(self._wakeup.wait(), 0.05 if self._stop.is_set() else None)
+                except asyncio.TimeoutError:
+                    pass
+            # the window runs from the oldest request's arrival, so under load batches go at once; and
+            # it ends when every connection has a request queued (one in flight each: none can add more)
+            deadline = self._pending[0].received + self.batch_window_s
+            while (self._pending_rows() < self.max_batch and len(self._pending) < self._stats.connections_open
+                   and (remaining := deadline - time.perf_counter()) > 0):
+                self._wakeup.clear()
+                try:
+                    await asyncio.wait_for(self._wakeup.wait(), remaining)
+                except asyncio.TimeoutError:
+                    break
+            batch, rows = [], 0
+            while self._pending and rows + self._pending[0].request.rows <= self.max_batch:
+                item = self._pending.popleft()
+                batch.append(item)
+                rows += item.request.rows
+            await self._run_batch(batch, executor, loop)
+
+    def _resolve_deterministic(self, request: InferRequest) -> bool | None:
+        return self.deterministic if request.deterministic is None else request.deterministic
+
+    async def _run_batch(self, batch: list[_Pending], executor, loop) -> None:
+        groups: dict[tuple, list[_Pending]] = {}
+        for item in batch:  # one policy call per sampling setting
+            groups.setdefault((self._resolve_deterministic(item.request), item.request.num_samples), []).append(item)
+        for (deterministic, num_samples), group in groups.items():
+            started = time.perf_counter()
+            observation = np.concatenate([item.request.observation for item in group])
+            try:
+                actions = await loop.run_in_executor(executor, self._infer, observation, deterministic, num_samples)
+            except Exception as err:  # noqa: BLE001 - every request of the group gets the error, the server goes on
+                logger.exception("policy call failed on a batch of %d observations", observation.shape[0])
+                for item in group:
+                    self._stats.errors["internal"] += 1
+                    if not item.future.done():
+                        item.future.set_result(error_message("internal", f"policy call failed: {type(err).__name__}: {err}"))
+                continue
+            infer_ms = 1000 * (time.perf_counter() - started)
+            rows = observation.shape[0] * (num_samples or 1)
+            self._stats.batches += 1
+            self._stats.batch_rows += rows
+            self._stats.max_batch_rows = max(self._stats.max_batch_rows, rows)
+            offset = 0
+            for item in group:
+                count = item.request.observation.shape[0]
+                timing = {"queue_ms": 1000 * (started - item.received), "infer_ms": infer_ms, "batch_rows": rows,
+                          "batch_requests": len(group)}
+                if not item.future.done():
+                    item.future.set_result({"action": actions[offset: offset + count], "timing": timing})
+                offset += count
+
+    def _infer(self, observation: np.ndarray, deterministic: bool | None, num_samples: int | None) -> np.ndarray:
+        actions = self.policy.act(observation, deterministic=deterministic, num_samples=num_samples)
+        return np.ascontiguousarray(actions, dtype=np.float32)
+
+    # --- logging and shutdown --------------------------------------------------------------------
+
+    async def _report_loop(self) -> None:
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(self.log_every_s)
+            now, latencies = time.monotonic(), self._stats.since_log
+            self._stats.since_log = []
+            if latencies:
+                p = _Stats.percentiles(latencies)
+                logger.info("%d requests in %.1f s (%.1f/s): latency p50 %.2f ms, p99 %.2f ms, max %.2f ms; "
+                            "%d batches so far, mean %.2f rows; errors %s", p["count"], now - last,
+                            p["count"] / (now - last), p["p50"], p["p99"], p["max"], self._stats.batches,
+                            self._stats.summary()["mean_batch_rows"], dict(self._stats.errors) or "none")
+            last = now
+
+    async def _shutdown(self, server, batcher, reporter, executor) -> None:
+        self._draining = True
+        inner = getattr(server, "server", None)
+        if inner is not None:
+            inner.close()  # stop accepting connections; open ones stay up until drained
+        in_flight = self._in_flight
+        deadline = time.monotonic() + self.drain_timeout_s
+        while (self._in_flight or self._pending) and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        if self._in_flight:
+            logger.warning("shutting down with %d requests still in flight after %.1f s", self._in_flight,
+                           self.drain_timeout_s)
+        server.close(close_connections=True)  # code 1001, going away
+        await server.wait_closed()
+        self._wakeup.set()
+        try:
+            await asyncio.wait_for(batcher, 5.0)
+        except (asyncio.TimeoutError, asyncio.CancelledError):
+            batcher.cancel()
+        if reporter is not None:
+            reporter.cancel()
+        executor.shutdown(wait=True)
+        logger.info("shut down cleanly (%d requests were in flight, %d served in total)", in_flight,
+                    self._stats.requests)
