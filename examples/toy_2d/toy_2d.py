@@ -36,7 +36,7 @@ from torchrl_cdp.toy import ToyRunConfig, flow_lines, train_toy
 METRICS = ["coverage_error", "min_mode_share", "within_mode_spread", "true_within_mode_spread", "centre_error",
            "distance", "sensitivity", "lambda_step_max", "lambda_eps_max", "step_ms"]
 PRESETS = {
-    "quick": dict(coefs=[1.0], seeds=[0], steps=1500),
+    "quick": dict(coefs=[1.0], seeds=[0], steps=1200),
     "full": dict(coefs=[0.01, 0.1, 1.0, 10.0], seeds=[0, 1, 2], steps=1500),
 }
 
