@@ -1,0 +1,94 @@
+# EDP / CDP for offline RL: `python examples/offline_rl/edp_cdp.py [key=value ...]`.
+#
+# The defaults are a quick demo sized for 2 CPU cores: CDP (EDP + the contraction term, gamma 0.1)
+# on a local PointMaze UMaze dataset (generated on first use, about 20 s), 3000 gradient steps with
+# 128-wide networks, evaluated every 1000 steps: a few minutes, no network needed (measured: README.md
+# beside this file). Keys marked "EDP:" differ from EDP's setting for that reason; the paper's tasks
+# run EDP's settings from sota-check/run_edp_cdp_<task>.sh (200k steps, eval every 20k).
+
+dataset: pointmaze/umaze  # pointmaze/{umaze,medium,large}: local dataset made on first use (replay_buffer.pointmaze_*);
+                          # a Minari id (D4RL/kitchen/complete-v2, D4RL/antmaze/medium-play-v1: `minari download <id>`);
+                          # or the path of a D4RL .hdf5 file (set env.name too, e.g. env.name=Hopper-v5)
+seed: 0
+resume: false             # true: continue from the newest checkpoint of this run folder (keep hydra.run.dir the same);
+                          # a checkpoint file or run folder: continue that run, in its folder
+
+env:
+  name: null              # gymnasium env id to evaluate in; null: the Minari dataset's own (eval) env; needed with a .hdf5 file
+  max_episode_steps: null # evaluation horizon; null: the env's (PointMaze UMaze 300, Kitchen 280, MuJoCo and AntMaze 1000)
+  serial: true            # run the evaluation envs in this process (SerialEnv); false: one worker process each (ParallelEnv)
+
+replay_buffer:
+  batch_size: 256
+  data_fraction: 1.0      # keep this fraction of whole episodes, seeded (the paper's low-data settings: 0.4, 0.05)
+  action_noise: 0.0       # std of N(0, std^2) noise added to the dataset actions, clipped to the action bounds (noisy-data setting)
+  reward_scaling: auto    # auto: from the dataset name (MuJoCo r*1000/(max-min return), AntMaze r-1, Kitchen/PointMaze raw); null: raw
+  root: null              # Minari datasets folder; null: $MINARI_DATASETS_PATH, else ~/.minari/datasets
+  pointmaze_steps: 100000 # size of a generated pointmaze/* dataset (D4RL's maze2d has 1M)
+  pointmaze_reference_episodes: 100  # episodes averaged for its reference scores (random / expert policy)
+
+optim:
+  gradient_steps: 3000
+  actor_lr: 1.0e-3        # EDP: 3e-4; both decay with a cosine to 0 at gradient_steps
+  critic_lr: 1.0e-3       # EDP: 3e-4
+
+network:
+  device: null            # null: cuda:0 when available, else cpu
+  num_threads: 1          # torch intra-op CPU threads; null: torch's default. These networks are small: on a shared
+                          # 2-core machine 2 threads ran 15x slower than 1 (thread pools fighting over the cores)
+  hidden_dim: 128         # EDP: 256; denoiser: Diffusion-QL MLP, num_layers x hidden_dim Mish layers
+  num_layers: 3
+  critic_hidden_dim: 128  # EDP: 256; twin Q: 3 x (Linear, LayerNorm, Mish)
+  prediction: sample      # the denoiser predicts the clean action (EDP) or the noise ("epsilon")
+  schedule: linear        # VP schedule: linear or cosine
+  solver: dpmsolver++_2m  # dpmsolver++_2m, ddim (EDP on AntMaze), ddpm or euler
+  num_steps: 15           # solver steps
+  num_candidates: 50      # evaluation policy: actions drawn per state (EDP: 50, AntMaze 200) ...
+  weight_temperature: 300.0  # ... one kept with probability softmax(weight_temperature * min Q) (EDP: MuJoCo 300, Kitchen 5)
+  sampling_temperature: 0.5  # scale of the initial noise at evaluation (EDP: 0.5); training samples with 1
+
+loss:
+  contraction_coef: 0.1   # gamma; 0 gives plain EDP (paper Table 6 has the best gamma per task)
+  contraction_type: step_map  # one of torchrl_cdp.contraction.CONTRACTION_TYPES; step_map is a hinge, 0 while every
+                              # solver step contracts by more than beta; the authors' code: frobenius_x0
+  contraction_threshold: 0.1  # beta
+  contraction_time_fraction: 0.1  # penalise the late 10% of diffusion time (the authors' offline-RL setting)
+  num_power_iterations: 3
+  contraction_batch_size: null  # penalise only this many samples per batch (cost control); null: all
+  eta: 0.1                # weight of the Q term (EDP: MuJoCo 1, AntMaze medium play/diverse 2/3, Kitchen 0.005);
+                          # small here: in 3000 steps the sparse-reward critic is still far from trained
+  gamma: 0.99             # discount
+  max_q_backup: false     # AntMaze: V' = max over 10 sampled next actions
+  ema_decay: 0.995        # target actor (the EMA policy) and target critic
+  ema_every: 1            # EDP: 5; update the targets every this many steps ...
+  ema_start: 1000         # ... and before this step the target actor follows the actor (Diffusion-QL)
+
+logger:
+  backend: csv            # csv (run folder/logs), tensorboard, wandb, or "" for none
+  project_name: torchrl_cdp
+  group_name: null
+  exp_name: null          # null: cdp_<dataset>_seed<seed> (edp_... when contraction_coef is 0)
+  mode: online            # wandb mode: online, offline or disabled
+  log_interval: 100       # training metrics: means over this many steps
+  eval_iter: 1000         # evaluate every this many steps, and at the end
+  eval_episodes: 10       # EDP: 50 (150 in CleanDiffuser)
+  eval_envs: 10           # episodes run side by side (one batch through the policy)
+  diagnostic_states: 16   # dataset states whose sampler sensitivity |d a0 / d a1| is measured at each evaluation; 0: off
+  checkpoint_interval: 1000  # also at the end
+  keep_checkpoints: 2
+  progress_bar: true
+
+compile:
+  compile: false          # torch.compile the update step; EDP only (contraction_coef 0): the contraction term needs
+                          # double backward, which torch.compile does not support
+  compile_mode: null      # null: "reduce-overhead", or "default" with cudagraphs (as TorchRL's sota-implementations)
+  cudagraphs: false       # CUDA graphs (tensordict.nn.CudaGraphModule), CUDA only
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/edp_cdp/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/edp_cdp/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}

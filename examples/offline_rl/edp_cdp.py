@@ -1,0 +1,394 @@
+"""EDP and CDP (EDP with the contraction loss, Abyaneh et al., ICLR 2026) for offline RL, on TorchRL.
+
+Reads top to bottom: dataset -> evaluation env -> diffusion actor and twin Q -> ``EDPLoss`` ->
+optimiser and cosine schedule -> logger and checkpoints -> training loop with periodic evaluation
+(EMA actor, Q-selection over sampled candidates) -> plot and summary. Config: ``config.yaml`` beside it.
+
+    python examples/offline_rl/edp_cdp.py                              # CDP on local PointMaze UMaze, CPU
+    python examples/offline_rl/edp_cdp.py loss.contraction_coef=0      # plain EDP
+    python examples/offline_rl/edp_cdp.py dataset=D4RL/kitchen/complete-v2      # after `minari download ...`
+    python examples/offline_rl/edp_cdp.py dataset=/data/hopper_medium_replay-v2.hdf5 env.name=Hopper-v5
+    bash sota-check/run_edp_cdp_kitchen_complete.sh                    # the paper's settings for a task
+    python examples/offline_rl/edp_cdp.py hydra.run.dir=runs/a resume=true       # continue a killed run
+    python examples/offline_rl/edp_cdp.py -m hydra/launcher=joblib loss.contraction_coef=0,0.1 seed=0,1,2
+    python examples/offline_rl/aggregate.py multirun/edp_cdp/<date>/<time>       # mean +- std tables
+
+A run folder (``hydra.run.dir``) holds ``logs/<exp_name>/scalars/*.csv`` (CSV backend),
+``checkpoints/ckpt_<step>.pt``, ``training_curves.png`` and ``summary.json``.
+"""
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import random
+import re
+import time
+import warnings
+from pathlib import Path
+
+import hydra
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from tensordict.nn import CudaGraphModule  # noqa: E402
+from torch.optim.lr_scheduler import LambdaLR  # noqa: E402
+from torchrl.objectives import SoftUpdate, ValueEstimators, group_optimizers  # noqa: E402
+from torchrl.record.loggers import get_logger  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+from torchrl_cdp import ContractiveDiffusionActor, EDPLoss, QSelectionActor, make_qvalue_network  # noqa: E402
+from torchrl_cdp.checkpoint import (  # noqa: E402
+    CheckpointManager,
+    get_rng_state,
+    load_checkpoint,
+    load_state_into,
+    set_rng_state,
+    state_of,
+)
+from torchrl_cdp.contraction import sampler_sensitivity  # noqa: E402
+from torchrl_cdp.data import (  # noqa: E402
+    ObservationNormStats,
+    add_action_noise,
+    datasets_root,
+    ensure_pointmaze_dataset,
+    load_d4rl_transitions,
+    load_minari_transitions,
+    make_offline_replay_buffer,
+    normalize_observations,
+    prepare_transitions,
+)
+from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores  # noqa: E402
+from torchrl_cdp.training import truncate_scalars  # noqa: E402
+
+# settings a resumed run may change; any other difference from the checkpoint's config is an error
+RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "compile.", "network.device", "network.num_threads",
+                  "env.serial", "replay_buffer.root")
+# metrics without meaning when contraction_coef is 0 (the loss returns NaN for them)
+CONTRACTION_ONLY = ("lambda_max", "contraction_violation")
+
+
+def load_transitions(cfg: DictConfig):
+    """``(transitions, dataset name, what to build the eval env from)`` for ``cfg.dataset``."""
+    name, root = str(cfg.dataset), cfg.replay_buffer.root
+    if name.endswith((".hdf5", ".h5")):
+        if not cfg.env.name:
+            raise ValueError(f"dataset={name!r} is a D4RL HDF5 file, which names no environment: "
+                             "set env.name, e.g. env.name=Hopper-v5")
+        return load_d4rl_transitions(name), Path(name).name, cfg.env.name
+    if name.startswith("pointmaze/"):
+        # one process generates a missing dataset, the others of a sweep wait for it
+        lock_dir = datasets_root(root)
+        lock_dir.mkdir(parents=True, exist_ok=True)
+        with open(lock_dir / ".torchrl_cdp_pointmaze.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            name = ensure_pointmaze_dataset(
+                name.split("/", 1)[1], cfg.replay_buffer.pointmaze_steps, root,
+                num_reference_episodes=cfg.replay_buffer.pointmaze_reference_episodes,
+                progress=cfg.logger.progress_bar)
+    return load_minari_transitions(name, root=root), name, cfg.env.name or name
+
+
+def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested config dicts."""
+    keys = sorted(set(saved) | set(current))
+    out = []
+    for key in keys:
+        a, b = saved.get(key), current.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}")
+    return out
+
+
+def _get(config: dict, dotted: str):
+    """``config["a"]["b"]`` for ``"a.b"`` (``None`` when absent)."""
+    for part in dotted.split("."):
+        config = config.get(part) if isinstance(config, dict) else None
+    return config
+
+
+def _slug(name) -> str:
+    """A dataset id or file path as one folder-safe word: ``D4RL/kitchen/complete-v2`` -> ``kitchen-complete-v2``."""
+    name = str(name)
+    if name.endswith((".hdf5", ".h5")):
+        name = Path(name).stem
+    return re.sub(r"[^A-Za-z0-9.]+", "-", name.removeprefix("D4RL/")).strip("-")
+
+
+def evaluate(policy, actor, loss_module, env, cfg, step, ref, diagnostic_obs) -> dict[str, float]:
+    """Roll the Q-selection policy (EMA actor) and measure the EMA sampler's sensitivity."""
+    actor.temperature = cfg.network.sampling_temperature
+    try:
+        result = evaluate_policy(policy, env, cfg.logger.eval_episodes, seed=cfg.seed + step,
+                                 ref_min=None if ref is None else ref[0], ref_max=None if ref is None else ref[1])
+    finally:
+        actor.temperature = 1.0
+    metrics = {"eval/return": result["return_mean"], "eval/episode_length": result["length_mean"],
+               "eval/wall_time_s": result["wall_time_s"]}
+    if "normalized_score_mean" in result:
+        metrics["eval/normalized_score"] = result["normalized_score_mean"]
+        metrics["eval/normalized_score_std"] = result["normalized_score_std"]
+    if "success_rate" in result:
+        metrics["eval/success_rate"] = result["success_rate"]
+    if "tasks_completed_mean" in result:
+        metrics["eval/tasks_completed"] = result["tasks_completed_mean"]
+    if diagnostic_obs is not None:
+        # median over states x 4 noises of the largest singular value of d a0 / d a1 through the solver
+        num_noises, device = 4, diagnostic_obs.device
+        generator = torch.Generator(device=device).manual_seed(step)
+        noise = torch.randn(len(diagnostic_obs) * num_noises, actor.action_numel, generator=generator, device=device)
+        with loss_module.target_actor_network_params.to_module(actor):
+            sensitivity = sampler_sensitivity(
+                lambda z: actor.sample(diagnostic_obs, noise=z, num_samples=num_noises).reshape(z.shape), noise)
+        metrics["eval/sampler_sensitivity"] = float(sensitivity.median())
+    return metrics
+
+
+def plot_history(history: dict, path: Path, title: str) -> None:
+    """Score and contraction metrics over training, one panel each."""
+    score = "eval/normalized_score" if "eval/normalized_score" in history else "eval/return"
+    panels = [
+        (score.split("/")[1].replace("_", " "), [score]),
+        ("success rate", ["eval/success_rate"]),
+        ("lambda_max (training batch)", ["train/lambda_max"]),
+        ("loss_contraction", ["train/loss_contraction"]),
+        ("Q", ["train/q_mean", "train/state_action_value", "train/target_value"]),
+        ("sampler sensitivity |da0/da1| (EMA actor)", ["eval/sampler_sensitivity"]),
+    ]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7))
+    for ax, (label, names) in zip(axes.flat, panels):
+        drawn = False
+        for name in names:
+            rows = history.get(name)
+            if rows:
+                steps, values = zip(*rows)
+                ax.plot(steps, values, marker="o" if name.startswith("eval/") else None, ms=3,
+                        label=name.split("/")[1])
+                drawn = True
+        if not drawn:
+            ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes, color="gray")
+        elif len(names) > 1:
+            ax.legend(fontsize=8)
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel("gradient step")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+@hydra.main(version_base="1.3", config_path=".", config_name="config")
+def main(cfg: DictConfig) -> float | None:
+    config = OmegaConf.to_container(cfg, resolve=True)
+    device = torch.device(cfg.network.device or ("cuda:0" if torch.cuda.is_available() else "cpu"))
+    if cfg.network.num_threads:
+        torch.set_num_threads(cfg.network.num_threads)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    coef = float(cfg.loss.contraction_coef)
+
+    # --- resume: a checkpoint brings its run folder, observation statistics and history ---
+    resume_path = CheckpointManager(run_dir / "checkpoints").resolve_resume(cfg.resume)
+    state = None
+    if resume_path is not None:
+        state = load_checkpoint(resume_path)
+        run_dir = resume_path.parent.parent
+        changed = [key for key in config_differences(state["config"], config)
+                   if not any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_KEYS)]
+        if changed:
+            values = ", ".join(f"{k}: {_get(state['config'], k)!r} -> {_get(config, k)!r}" for k in changed)
+            raise ValueError(f"resume={cfg.resume!r}: the checkpoint {resume_path} was trained with other settings "
+                             f"({values}); resume with the same settings or start a new run")
+    manager = CheckpointManager(run_dir / "checkpoints", keep_last=cfg.logger.keep_checkpoints)
+
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+
+    # --- data: transitions -> data_fraction, reward scaling -> action noise -> normalised observations ---
+    transitions, dataset_name, eval_source = load_transitions(cfg)
+    transitions = prepare_transitions(
+        transitions, dataset_name=dataset_name, data_fraction=cfg.replay_buffer.data_fraction,
+        reward_scaling=cfg.replay_buffer.reward_scaling, seed=cfg.seed)
+    if state is not None:
+        obs_stats = ObservationNormStats.from_state_dict(state["obs_stats"])
+    else:
+        obs_stats = ObservationNormStats.from_transitions(transitions)
+    # the evaluation env normalises with the same statistics; a dataset that does not match it fails here
+    eval_env = make_eval_env(eval_source, obs_stats=obs_stats, num_envs=cfg.logger.eval_envs,
+                             max_episode_steps=cfg.env.max_episode_steps, seed=cfg.seed, device=device,
+                             root=cfg.replay_buffer.root, serial=cfg.env.serial)
+    action_spec = eval_env.action_spec_unbatched
+    obs_dim, action_dim = transitions["observation"].shape[-1], transitions["action"].shape[-1]
+    if tuple(action_spec.shape) != (action_dim,):
+        raise ValueError(f"dataset {cfg.dataset!r} has {action_dim}-dim actions but the eval env {eval_source!r} "
+                         f"takes actions of shape {tuple(action_spec.shape)}: set env.name to the dataset's env")
+    transitions = add_action_noise(transitions, cfg.replay_buffer.action_noise, seed=cfg.seed,
+                                   low=action_spec.space.low, high=action_spec.space.high)
+    transitions = normalize_observations(transitions, obs_stats)
+    replay_buffer = make_offline_replay_buffer(transitions, batch_size=cfg.replay_buffer.batch_size, device=device)
+    sample_generator = torch.Generator().manual_seed(cfg.seed)
+    replay_buffer.set_rng(sample_generator)
+    ref = reference_scores(dataset_name, cfg.replay_buffer.root)
+    if ref is None and cfg.env.name:
+        ref = reference_scores(cfg.env.name)
+    diagnostic_obs = None
+    if cfg.logger.diagnostic_states:
+        pick = torch.randperm(len(transitions), generator=torch.Generator().manual_seed(cfg.seed))
+        diagnostic_obs = transitions["observation"][pick[: cfg.logger.diagnostic_states]].to(device)
+
+    # --- actor, critic, loss ---
+    actor = ContractiveDiffusionActor(
+        action_dim, obs_dim, spec=action_spec, schedule=cfg.network.schedule, prediction=cfg.network.prediction,
+        solver=cfg.network.solver, num_steps=cfg.network.num_steps,
+        denoiser_kwargs={"hidden_dim": cfg.network.hidden_dim, "num_layers": cfg.network.num_layers}).to(device)
+    qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
+    loss_module = EDPLoss(
+        actor, qvalue, eta=cfg.loss.eta, contraction_coef=coef, contraction_type=cfg.loss.contraction_type,
+        contraction_threshold=cfg.loss.contraction_threshold,
+        contraction_time_fraction=cfg.loss.contraction_time_fraction,
+        num_power_iterations=cfg.loss.num_power_iterations, contraction_batch_size=cfg.loss.contraction_batch_size,
+        max_q_backup=cfg.loss.max_q_backup)
+    loss_module.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
+    target_updater = SoftUpdate(loss_module, tau=1.0 - cfg.loss.ema_decay)
+    eval_actor = loss_module.actor_network  # the functional copy that EMA parameters are loaded into
+    policy = QSelectionActor.from_loss(loss_module, use_target=True, num_candidates=cfg.network.num_candidates,
+                                       temperature=cfg.network.weight_temperature)
+
+    # --- optimiser: Adam on actor and critic, cosine decay to 0 at gradient_steps ---
+    optimizer = group_optimizers(
+        torch.optim.Adam(loss_module.actor_network_params.parameters(), lr=cfg.optim.actor_lr),
+        torch.optim.Adam(loss_module.qvalue_network_params.parameters(), lr=cfg.optim.critic_lr))
+    total_steps = cfg.optim.gradient_steps
+    # closed form in the step, so resuming with more gradient_steps stretches the schedule
+    scheduler = LambdaLR(optimizer, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps)))
+
+    # --- logger, history, restored state ---
+    exp_name = state["exp_name"] if state is not None else (
+        cfg.logger.exp_name or f"{'cdp' if coef > 0 else 'edp'}_{_slug(cfg.dataset)}_seed{cfg.seed}")
+    step, history = 0, {}
+    if state is not None:
+        load_state_into(state, loss=loss_module, optimizer=optimizer, scheduler=scheduler,
+                        sample_generator=sample_generator)
+        step, history = state["step"], {k: [tuple(r) for r in v] for k, v in state["history"].items()}
+        print(f"resuming from {resume_path} at step {step}")
+        truncate_scalars(run_dir / "logs", step)  # rows a killed run logged after its last checkpoint
+    logger = None
+    if cfg.logger.backend:
+        saved_logger = state.get("logger") if state is not None else None
+        logger = get_logger(
+            cfg.logger.backend, logger_name=str(run_dir / "logs"), experiment_name=exp_name,
+            # a resumed W&B run continues the same run id; CSV and TensorBoard append to the same folder
+            state_dict=saved_logger if cfg.logger.backend == "wandb" and saved_logger else None,
+            wandb_kwargs={"project": cfg.logger.project_name, "group": cfg.logger.group_name,
+                          "mode": cfg.logger.mode, "config": config})
+    if state is not None:
+        set_rng_state(state["rng"])  # last, so that nothing above shifts the draws that follow
+
+    def log(metrics: dict[str, float]) -> None:
+        for name, value in metrics.items():
+            history.setdefault(name, []).append((step, float(value)))
+            if logger is not None:
+                logger.log_scalar(name, float(value), step=step)
+
+    def save_checkpoint() -> None:
+        manager.save(step, {
+            **state_of(loss=loss_module, optimizer=optimizer, scheduler=scheduler, sample_generator=sample_generator),
+            "step": step, "rng": get_rng_state(), "obs_stats": obs_stats.state_dict(), "config": config,
+            "exp_name": exp_name, "history": {k: [list(r) for r in v] for k, v in history.items()},
+            "logger": logger.state_dict() if logger is not None else None,
+        })
+
+    # --- one gradient step on actor and critic (targets and schedule are stepped outside) ---
+    def update(batch):
+        loss_td = loss_module(batch)
+        (loss_td["loss_actor"] + loss_td["loss_qvalue"]).backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        return loss_td.detach()
+
+    if cfg.compile.compile:
+        if coef > 0:  # the contraction loss differentiates a Jacobian
+            raise ValueError("compile.compile=true needs loss.contraction_coef=0: the contraction term needs double "
+                             "backward, which torch.compile (aot_autograd) does not support (torch "
+                             f"{torch.__version__}); got loss.contraction_coef={coef}")
+        mode = cfg.compile.compile_mode or ("default" if cfg.compile.cudagraphs else "reduce-overhead")
+        update = torch.compile(update, mode=mode)
+    if cfg.compile.cudagraphs:
+        if device.type != "cuda":
+            raise ValueError(f"compile.cudagraphs needs a CUDA device, got network.device={device}")
+        warnings.warn("CudaGraphModule is experimental and may lead to silently wrong results", UserWarning)
+        update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
+
+    def update_targets() -> None:
+        if step % cfg.loss.ema_every == 0:
+            target_updater.step()
+        if step < cfg.loss.ema_start:  # the EMA actor starts from the actor, as in Diffusion-QL
+            with torch.no_grad():
+                loss_module.target_actor_network_params.update_(loss_module.actor_network_params.detach())
+
+    # --- training loop ---
+    start_step, start_time = step, time.perf_counter()
+    postfix = {}
+    sums, count, train_time = None, 0, 0.0
+    progress = tqdm(total=total_steps, initial=step, desc=exp_name, disable=not cfg.logger.progress_bar,
+                    dynamic_ncols=True)
+    while step < total_steps:
+        tic = time.perf_counter()
+        batch = replay_buffer.sample().to(device)
+        if cfg.compile.compile or cfg.compile.cudagraphs:
+            torch.compiler.cudagraph_mark_step_begin()
+        loss_td = update(batch)
+        step += 1
+        update_targets()
+        scheduler.step()
+        sums = loss_td.clone() if sums is None else sums + loss_td
+        count += 1
+        train_time += time.perf_counter() - tic
+        progress.update(1)
+
+        if step % cfg.logger.log_interval == 0 or step == total_steps:
+            means = {k: float(v) for k, v in (sums / count).items() if not (coef == 0 and k in CONTRACTION_ONLY)}
+            log({**{f"train/{k}": v for k, v in means.items()}, "train/lr": scheduler.get_last_lr()[0],
+                 "train/steps_per_s": count / train_time})
+            postfix["loss_q"] = f"{means['loss_qvalue']:.3g}"
+            progress.set_postfix(postfix)
+            sums, count, train_time = None, 0, 0.0
+        if step % cfg.logger.eval_iter == 0 or step == total_steps:
+            metrics = evaluate(policy, eval_actor, loss_module, eval_env, cfg, step, ref, diagnostic_obs)
+            log(metrics)
+            postfix["score"] = f"{metrics.get('eval/normalized_score', metrics['eval/return']):.1f}"
+            progress.set_postfix(postfix)
+            plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({dataset_name})")
+        if step % cfg.logger.checkpoint_interval == 0 or step == total_steps:
+            save_checkpoint()
+    progress.close()
+
+    # --- summary ---
+    wall_time = time.perf_counter() - start_time
+    if not (run_dir / "training_curves.png").exists():  # resumed at the last step: nothing was plotted
+        plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({dataset_name})")
+    final = {name: rows[-1][1] for name, rows in history.items() if name.startswith("eval/") and rows}
+    summary = {"dataset": str(cfg.dataset), "dataset_id": dataset_name, "contraction_coef": coef, "seed": cfg.seed,
+               "gradient_steps": step, "steps_this_session": step - start_step, "wall_time_s": wall_time,
+               "final": final}
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"{exp_name}: {step} steps in {wall_time:.0f} s; final " +
+          ", ".join(f"{k.split('/')[1]} {v:.3g}" for k, v in final.items()))
+    eval_env.close()
+    if logger is not None:
+        logger.close()
+    return final.get("eval/normalized_score")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,5 @@
+#!/usr/bin/env bash
+# EDP and CDP on Minari D4RL/antmaze/medium-diverse-v1 (paper Table 1). Knobs (SEEDS, STEPS, LAUNCHER, D4RL_DIR, OUT, ...): common.sh
+# CDP uses the contraction_coef (gamma) of the paper's Table 6 for this task; EDP is the same run with gamma 0.
+source "$(dirname "$0")/common.sh"
+run_antmaze antmaze_medium_diverse 0.001 D4RL/antmaze/medium-diverse-v1 3.0 "$@"
