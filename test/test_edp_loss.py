@@ -17,15 +17,6 @@ from torchrl_cdp.modules import QSelectionActor, QValueMLP, make_qvalue_network
 from torchrl_cdp.objectives import EDPLoss
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_intra_op_thread():
-    # tensors here are small: on shared CPUs intra-op threads only add contention (10x slower)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(autouse=True)
 def _no_target_warning():
     # tests that never step an updater would otherwise warn about target parameters on every call

@@ -278,7 +278,8 @@ def test_client_disconnecting_mid_request(policy):
         with PolicyClient(LOOPBACK, server.port) as client:
             obs = np.ones(OBS)
             np.testing.assert_allclose(client.infer({"observation": obs})["action"], _expected(policy, obs), atol=1e-5)
-        assert server.stats()["connections_open"] == 0
+        # the server sees the client's close a moment after the client returns: wait, don't race it
+        _wait_for(lambda: server.stats()["connections_open"] == 0)
 
 
 def test_token_required_off_loopback(policy, monkeypatch, capsys):
