@@ -1,0 +1,74 @@
+"""Same seed, same results: 100 seeded CPU training steps give identical losses twice (issue 5, item 4)."""
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+
+from torchrl_cdp import ContractiveDiffusionActor, DBCLoss, EDPLoss, make_qvalue_network
+
+
+def _buffer(seed, n=512, obs_dim=4, act_dim=2):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, obs_dim, generator=g)
+    data = TensorDict({
+        "observation": obs,
+        "action": torch.rand(n, act_dim, generator=g) * 2 - 1,
+        "next": TensorDict({
+            "observation": obs + 0.1 * torch.randn(n, obs_dim, generator=g),
+            "reward": torch.randn(n, 1, generator=g),
+            "done": torch.zeros(n, 1, dtype=torch.bool),
+            "terminated": torch.zeros(n, 1, dtype=torch.bool),
+        }, batch_size=[n]),
+    }, batch_size=[n])
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), sampler=RandomSampler(), batch_size=64)
+    rb.extend(data)
+    return rb
+
+
+def _run_dbc(seed, steps=100):
+    torch.manual_seed(seed)
+    rb = _buffer(seed)
+    actor = ContractiveDiffusionActor(2, 4, spec=Bounded(-1.0, 1.0, shape=(2,)), num_steps=5,
+                                      denoiser_kwargs={"hidden_dim": 32})
+    loss_fn = DBCLoss(actor, contraction_coef=1.0)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(steps):
+        out = loss_fn(rb.sample())
+        loss = out["loss_diffusion"] + out["loss_contraction"]
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        losses.append(torch.stack([out["loss_diffusion"].detach(), out["loss_contraction"].detach()]))
+    return torch.stack(losses), torch.cat([p.detach().flatten() for p in loss_fn.parameters()])
+
+
+def _run_edp(seed, steps=100):
+    torch.manual_seed(seed)
+    rb = _buffer(seed)
+    actor = ContractiveDiffusionActor(2, 4, spec=Bounded(-1.0, 1.0, shape=(2,)), num_steps=3,
+                                      denoiser_kwargs={"hidden_dim": 32})
+    loss_fn = EDPLoss(actor, make_qvalue_network(4, 2, hidden_dim=32), contraction_coef=0.1)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(steps):
+        out = loss_fn(rb.sample())
+        loss = out["loss_actor"] + out["loss_qvalue"]
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        losses.append(torch.stack([out["loss_actor"].detach(), out["loss_qvalue"].detach()]))
+    return torch.stack(losses), torch.cat([p.detach().flatten() for p in loss_fn.parameters()])
+
+
+def test_dbc_cdp_training_is_deterministic():
+    (l1, p1), (l2, p2) = _run_dbc(3), _run_dbc(3)
+    assert torch.isfinite(l1).all()
+    assert torch.equal(l1, l2) and torch.equal(p1, p2)
+    l3, _ = _run_dbc(4)
+    assert not torch.equal(l1, l3)  # a different seed does change the run
+
+
+def test_edp_cdp_training_is_deterministic():
+    (l1, p1), (l2, p2) = _run_edp(3), _run_edp(3)
+    assert torch.isfinite(l1).all()
+    assert torch.equal(l1, l2) and torch.equal(p1, p2)
