@@ -24,40 +24,35 @@ def _buffer(seed, n=512, obs_dim=4, act_dim=2):
     return rb
 
 
-def _run_dbc(seed, steps=100):
+def _actor(num_steps):
+    return ContractiveDiffusionActor(2, 4, spec=Bounded(-1.0, 1.0, shape=(2,)), num_steps=num_steps,
+                                     denoiser_kwargs={"hidden_dim": 32})
+
+
+def _train(make_loss, keys, seed, steps=100):
+    """``steps`` Adam steps of ``make_loss()`` on a seeded buffer; the logged losses and final parameters."""
     torch.manual_seed(seed)
     rb = _buffer(seed)
-    actor = ContractiveDiffusionActor(2, 4, spec=Bounded(-1.0, 1.0, shape=(2,)), num_steps=5,
-                                      denoiser_kwargs={"hidden_dim": 32})
-    loss_fn = DBCLoss(actor, contraction_coef=1.0)
+    loss_fn = make_loss()
     optim = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
     losses = []
     for _ in range(steps):
         out = loss_fn(rb.sample())
-        loss = out["loss_diffusion"] + out["loss_contraction"]
+        loss = sum(out[k] for k in keys)
         optim.zero_grad()
         loss.backward()
         optim.step()
-        losses.append(torch.stack([out["loss_diffusion"].detach(), out["loss_contraction"].detach()]))
+        losses.append(torch.stack([out[k].detach() for k in keys]))
     return torch.stack(losses), torch.cat([p.detach().flatten() for p in loss_fn.parameters()])
 
 
-def _run_edp(seed, steps=100):
-    torch.manual_seed(seed)
-    rb = _buffer(seed)
-    actor = ContractiveDiffusionActor(2, 4, spec=Bounded(-1.0, 1.0, shape=(2,)), num_steps=3,
-                                      denoiser_kwargs={"hidden_dim": 32})
-    loss_fn = EDPLoss(actor, make_qvalue_network(4, 2, hidden_dim=32), contraction_coef=0.1)
-    optim = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(steps):
-        out = loss_fn(rb.sample())
-        loss = out["loss_actor"] + out["loss_qvalue"]
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-        losses.append(torch.stack([out["loss_actor"].detach(), out["loss_qvalue"].detach()]))
-    return torch.stack(losses), torch.cat([p.detach().flatten() for p in loss_fn.parameters()])
+def _run_dbc(seed):
+    return _train(lambda: DBCLoss(_actor(5), contraction_coef=1.0), ("loss_diffusion", "loss_contraction"), seed)
+
+
+def _run_edp(seed):
+    return _train(lambda: EDPLoss(_actor(3), make_qvalue_network(4, 2, hidden_dim=32), contraction_coef=0.1),
+                  ("loss_actor", "loss_qvalue"), seed)
 
 
 def test_dbc_cdp_training_is_deterministic():
