@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from torchrl_cdp.nn import DENOISERS, DQLMLPDenoiser, ResidualMLPDenoiser, SinusoidalTimeEmbedding, make_denoiser
+from torchrl_cdp.nn import DENOISERS, DQLMLPDenoiser, Mish, ResidualMLPDenoiser, SinusoidalTimeEmbedding, make_denoiser
 
 
 
@@ -99,7 +99,7 @@ def test_dql_mlp_architecture():
     linears = [m for m in net.mlp if isinstance(m, torch.nn.Linear)]
     assert [m.out_features for m in linears] == [256, 256, 256, 6]
     assert linears[0].in_features == 6 + 16 + 17
-    assert sum(isinstance(m, torch.nn.Mish) for m in net.mlp) == 3
+    assert sum(isinstance(m, Mish) for m in net.mlp) == 3  # torchrl_cdp's Mish: same function, faster CPU kernels
 
 
 def test_sinusoidal_time_embedding():

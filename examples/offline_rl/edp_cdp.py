@@ -265,9 +265,11 @@ def main(cfg: DictConfig) -> float | None:
                                        temperature=cfg.network.weight_temperature)
 
     # --- optimiser: Adam on actor and critic, cosine decay to 0 at gradient_steps ---
+    # fused Adam (one kernel for all parameters; CPU and CUDA): part of the EDP iteration speed-up
+    # measured by benchmarks/bench_edp.py
     optimizer = group_optimizers(
-        torch.optim.Adam(loss_module.actor_network_params.parameters(), lr=cfg.optim.actor_lr),
-        torch.optim.Adam(loss_module.qvalue_network_params.parameters(), lr=cfg.optim.critic_lr))
+        torch.optim.Adam(loss_module.actor_network_params.parameters(), lr=cfg.optim.actor_lr, fused=True),
+        torch.optim.Adam(loss_module.qvalue_network_params.parameters(), lr=cfg.optim.critic_lr, fused=True))
     total_steps = cfg.optim.gradient_steps
     # closed form in the step, so resuming with more gradient_steps stretches the schedule
     scheduler = LambdaLR(optimizer, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps)))

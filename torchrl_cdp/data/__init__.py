@@ -1,4 +1,5 @@
-"""Offline RL data: Minari / D4RL datasets as TorchRL replay buffers, and local PointMaze datasets.
+"""Datasets as TorchRL replay buffers: Minari / D4RL (offline RL), local PointMaze datasets, and
+Robomimic HDF5 demonstrations with observation history and action chunks (imitation).
 
 Typical use::
 
@@ -22,6 +23,16 @@ from torchrl_cdp.data.pointmaze import (
     make_pointmaze_env,
     pointmaze_dataset_id,
 )
+from torchrl_cdp.data.robomimic import (
+    ROBOMIMIC_IMAGE_KEYS,
+    ROBOMIMIC_LOWDIM_KEYS,
+    ActionNormalizer,
+    EpisodeWindowTransform,
+    RobomimicDataset,
+    list_robomimic_demos,
+    load_robomimic,
+    make_robomimic_replay_buffer,
+)
 from torchrl_cdp.data.replay_buffer import make_offline_replay_buffer, prepare_transitions
 from torchrl_cdp.data.transforms import (
     REWARD_FAMILIES,
@@ -35,6 +46,14 @@ from torchrl_cdp.data.transforms import (
 )
 
 __all__ = [
+    "ROBOMIMIC_IMAGE_KEYS",
+    "ROBOMIMIC_LOWDIM_KEYS",
+    "ActionNormalizer",
+    "EpisodeWindowTransform",
+    "RobomimicDataset",
+    "list_robomimic_demos",
+    "load_robomimic",
+    "make_robomimic_replay_buffer",
     "REWARD_FAMILIES",
     "ObservationNormStats",
     "PointMazeExpert",

@@ -16,6 +16,25 @@ Example:
     torch.Size([3, 2])
     >>> actor.sample(torch.randn(3, 4), num_samples=10).shape   # 10 candidates per state
     torch.Size([3, 10, 2])
+
+Multi-key observations (cameras + proprioception): give an ``observation_encoder`` that reads a
+TensorDict, such as :class:`~torchrl_cdp.nn.ObservationEncoder`. The actor's ``in_keys`` default to
+the encoder's (``["observation", "agentview_image", "robot0_eye_in_hand_image"]``); ``forward``
+hands the encoder ``tensordict.select(*in_keys)``, and ``sample`` takes that sub-TensorDict:
+
+    >>> from torchrl_cdp.nn import DIT_PRESETS, ObservationEncoder
+    >>> enc = ObservationEncoder(lowdim_dim=9, obs_steps=2, width=0.125)
+    >>> actor = ContractiveDiffusionActor((16, 7), observation_encoder=enc, num_steps=3,
+    ...                                   denoiser_type="dit", denoiser_kwargs=DIT_PRESETS["small"]).eval()
+    >>> actor.in_keys
+    ['observation', 'agentview_image', 'robot0_eye_in_hand_image']
+    >>> td = TensorDict({"observation": torch.randn(3, 2, 9),
+    ...                  "agentview_image": torch.zeros(3, 2, 84, 84, 3, dtype=torch.uint8),
+    ...                  "robot0_eye_in_hand_image": torch.zeros(3, 2, 84, 84, 3, dtype=torch.uint8)}, [3])
+    >>> actor(td)["action"].shape
+    torch.Size([3, 16, 7])
+    >>> actor.sample(td.select(*actor.in_keys), num_samples=4).shape
+    torch.Size([3, 4, 16, 7])
 """
 from __future__ import annotations
 
@@ -58,7 +77,11 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             actions; defaults to the DQL MLP (``denoiser_kwargs`` go to it).
 
     Keyword Args:
-        in_keys / out_keys: TensorDict keys (``["observation"]`` / ``["action"]``).
+        in_keys / out_keys: TensorDict keys (``["observation"]`` / ``["action"]``). Several
+            ``in_keys`` need an ``observation_encoder``, which then receives the sub-TensorDict
+            ``tensordict.select(*in_keys)``; without ``in_keys`` an encoder's own ``in_keys``
+            attribute is used when it has one. One key may also name a nested TensorDict, which
+            goes to the encoder as is.
         spec: the action spec; a :class:`~torchrl.data.Bounded` spec gives the clipping bounds.
         schedule: ``"linear"`` (default) or ``"cosine"``, or a :class:`VPSchedule`.
         prediction: what the backbone predicts, ``"epsilon"`` (noise) or ``"sample"`` (clean action).
@@ -69,9 +92,13 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         clip_denoised: clip the predicted clean action to the bounds at every solver step.
         num_extra_steps: DBC's "Diffusion-X" extra final denoising steps (0).
         temperature: scale of the initial noise (1.0).
-        observation_encoder: optional module applied to the observation before flattening
-            (image encoders); its output size must match the denoiser's condition size.
-        denoiser_type / denoiser_kwargs: the default backbone (``"dql_mlp"`` or ``"residual_mlp"``).
+        observation_encoder: optional module applied to the observation (a tensor, or a
+            TensorDict of several keys) giving ``[*batch, cond_dim]``; it validates its own input
+            (e.g. uint8 images), and its ``out_features`` sets the default denoiser's condition
+            size. It runs once per :meth:`sample` call, not per solver step; its gradients flow
+            from the losses. Call ``actor.eval()`` before acting if it augments in training mode.
+        denoiser_type / denoiser_kwargs: the default backbone (``"dql_mlp"``, ``"residual_mlp"``, or
+            ``"dit"``: a transformer over the chunk ``action_dim = (horizon, per-step size)``).
     """
 
     def __init__(self, action_dim: int | Sequence[int], obs_dim: int | Sequence[int] | None = None,
@@ -84,10 +111,13 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
                  observation_encoder: nn.Module | None = None, denoiser_type: str = "dql_mlp",
                  denoiser_kwargs: dict | None = None):
         super().__init__()
-        self.in_keys = list(in_keys) if in_keys is not None else ["observation"]
+        if in_keys is None:
+            in_keys = getattr(observation_encoder, "in_keys", None) or ["observation"]
+        self.in_keys = list(in_keys)
         self.out_keys = list(out_keys) if out_keys is not None else ["action"]
-        if len(self.in_keys) != 1 or len(self.out_keys) != 1:
-            raise ValueError(f"expected one in_key and one out_key, got in_keys={self.in_keys}, out_keys={self.out_keys}")
+        if not self.in_keys or len(self.out_keys) != 1 or (len(self.in_keys) > 1 and observation_encoder is None):
+            raise ValueError(f"expected one in_key and one out_key (several in_keys need an observation_encoder that "
+                             f"reads a TensorDict), got in_keys={self.in_keys}, out_keys={self.out_keys}")
         if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.action_shape = _as_shape(action_dim, "action_dim")
@@ -97,7 +127,8 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             if self.obs_shape is None and observation_encoder is None:
                 raise ValueError("obs_dim is required when no denoiser is given (0 for an unconditional actor)")
             cond_dim = getattr(observation_encoder, "out_features", None) or (math.prod(self.obs_shape) if self.obs_shape != (0,) else 0)
-            denoiser = make_denoiser(denoiser_type, self.action_numel, cond_dim, **(denoiser_kwargs or {}))
+            denoiser = make_denoiser(denoiser_type, self.action_numel, cond_dim, action_shape=self.action_shape,
+                                     **(denoiser_kwargs or {}))
         self.denoiser = denoiser
         self.observation_encoder = observation_encoder
         self.schedule = make_schedule(schedule)
@@ -138,15 +169,21 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         batch = a.shape[: a.ndim - n]
         return a.reshape(-1, self.action_numel), batch
 
-    def encode(self, observation: torch.Tensor | None) -> tuple[torch.Tensor | None, torch.Size]:
-        """The denoiser's condition ``[B, cond_dim]`` and the batch shape of ``observation``."""
+    def encode(self, observation: torch.Tensor | TensorDictBase | None) -> tuple[torch.Tensor | None, torch.Size]:
+        """The denoiser's condition ``[B, cond_dim]`` and the batch shape of ``observation``.
+
+        ``observation`` is a tensor, or (with an ``observation_encoder`` that reads one) a
+        TensorDict such as ``tensordict.select(*actor.in_keys)``."""
         if observation is None:
             return None, torch.Size([])
-        if not torch.is_floating_point(observation):
-            raise ValueError(f"observation must be a floating-point tensor, got dtype {observation.dtype}")
         if self.observation_encoder is not None:
             obs = self.observation_encoder(observation)
             return obs.reshape(-1, obs.shape[-1]), obs.shape[:-1]
+        if isinstance(observation, TensorDictBase):
+            raise TypeError(f"a TensorDict observation (keys {sorted(map(str, observation.keys(True, True)))}) needs "
+                            "an observation_encoder that reads it; this actor has none")
+        if not torch.is_floating_point(observation):
+            raise ValueError(f"observation must be a floating-point tensor, got dtype {observation.dtype}")
         if self.obs_shape is None:  # custom denoiser without obs_dim: flatten the last dim only
             return observation.reshape(-1, observation.shape[-1]), observation.shape[:-1]
         n = len(self.obs_shape)
@@ -225,13 +262,14 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             cache[key] = self.schedule.time_grid(num_steps, spacing=self.time_spacing, dtype=dtype, device=device)
         return cache[key]
 
-    def sample(self, observation: torch.Tensor | None, noise: torch.Tensor | None = None, *,
+    def sample(self, observation: torch.Tensor | TensorDictBase | None, noise: torch.Tensor | None = None, *,
                num_samples: int | None = None, solver: str | None = None, num_steps: int | None = None,
                temperature: float | None = None, generator: torch.Generator | None = None,
                return_trajectory: bool = False):
         """Actions for ``observation`` (batch shape ``S``): ``[*S, *action_shape]``, or ``[*S, N, ...]``
-        with ``num_samples=N`` candidates per state. ``noise`` (flattened to ``[-1, D]`` in that
-        order) replaces the initial latent. With ``return_trajectory=True`` also returns the
+        with ``num_samples=N`` candidates per state. The observation is encoded once (then repeated
+        for the candidates); every solver step reuses that condition. ``noise`` (flattened to
+        ``[-1, D]`` in that order) replaces the initial latent. With ``return_trajectory=True`` also returns the
         solver's :class:`~torchrl_cdp.diffusion.SamplerTrajectory` (flattened actions)."""
         cond, batch = self.encode(observation)
         if cond is not None and num_samples is not None:
@@ -265,11 +303,24 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         x = x.reshape(shape)
         return (x, traj) if return_trajectory else x
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def read_observation(self, tensordict: TensorDictBase) -> torch.Tensor | TensorDictBase | None:
+        """What :meth:`sample` conditions on: the ``in_keys[0]`` entry, or ``tensordict.select(*in_keys)``
+        when the actor reads several keys; ``None`` for an unconditional actor without the key.
+        A missing key raises a KeyError that lists the keys present."""
+        if len(self.in_keys) > 1:
+            missing = [key for key in self.in_keys if key not in tensordict.keys(True)]
+            if missing:
+                raise KeyError(f"ContractiveDiffusionActor expected keys {self.in_keys} in the input tensordict, "
+                               f"missing {missing}; found keys {list(tensordict.keys(True, True))}")
+            return tensordict.select(*self.in_keys)
         observation = tensordict.get(self.in_keys[0], None)
         if observation is None and self.obs_shape != (0,):
             raise KeyError(f"ContractiveDiffusionActor expected key {self.in_keys[0]!r} in the input tensordict, "
                            f"found keys {list(tensordict.keys(True, True))}")
+        return observation
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = self.read_observation(tensordict)
         if observation is None:  # unconditional: one action per entry of the tensordict's batch
             batch = tensordict.batch_size
             action = self.sample(None, num_samples=batch.numel()).reshape(*batch, *self.action_shape)

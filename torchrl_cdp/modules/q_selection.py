@@ -30,6 +30,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type, set_exploration_type
 from torchrl.modules import ValueOperator
 
+from ..nn.activations import Mish
 from .actor import _as_shape
 
 __all__ = ["QValueMLP", "make_qvalue_network", "QSelectionActor"]
@@ -52,7 +53,7 @@ class QValueMLP(nn.Module):
         self.action_numel = math.prod(self.action_shape)
         layers, width = [], self.obs_dim + self.action_numel
         for _ in range(num_layers):
-            layers += [nn.Linear(width, hidden_dim), nn.LayerNorm(hidden_dim), nn.Mish()]
+            layers += [nn.Linear(width, hidden_dim), nn.LayerNorm(hidden_dim), Mish()]
             width = hidden_dim
         layers.append(nn.Linear(width, 1))
         self.mlp = nn.Sequential(*layers)

@@ -7,6 +7,10 @@
 They return a ``[B, action_dim]`` tensor; whether it is read as the noise or the clean action is
 the actor's ``prediction`` setting, not the backbone's.
 
+:data:`DENOISERS` holds the MLPs, which see the action flattened; :data:`SEQUENCE_DENOISERS` the
+backbones that read an action chunk as a sequence (``"dit"``, :class:`~torchrl_cdp.nn.DiT1dDenoiser`)
+and so need its shape. :func:`make_denoiser` builds either by name.
+
 Example:
     >>> import torch
     >>> from torchrl_cdp.nn import DQLMLPDenoiser
@@ -21,7 +25,10 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["SinusoidalTimeEmbedding", "DQLMLPDenoiser", "ResidualMLPDenoiser", "make_denoiser", "DENOISERS"]
+from .activations import Mish
+
+__all__ = ["SinusoidalTimeEmbedding", "DQLMLPDenoiser", "ResidualMLPDenoiser", "make_denoiser", "DENOISERS",
+           "SEQUENCE_DENOISERS"]
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -61,12 +68,12 @@ class DQLMLPDenoiser(nn.Module):
         super().__init__()
         self.action_dim, self.cond_dim = action_dim, cond_dim
         self.time_mlp = nn.Sequential(
-            SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, 2 * time_dim), nn.Mish(),
+            SinusoidalTimeEmbedding(time_dim), nn.Linear(time_dim, 2 * time_dim), Mish(),
             nn.Linear(2 * time_dim, time_dim),
         )
         layers, width = [], action_dim + time_dim + cond_dim
         for _ in range(num_layers):
-            layers += [nn.Linear(width, hidden_dim), nn.Mish()]
+            layers += [nn.Linear(width, hidden_dim), Mish()]
             width = hidden_dim
         layers.append(nn.Linear(width, action_dim))
         self.mlp = nn.Sequential(*layers)
@@ -110,9 +117,39 @@ class ResidualMLPDenoiser(nn.Module):
 
 DENOISERS = {"dql_mlp": DQLMLPDenoiser, "residual_mlp": ResidualMLPDenoiser}
 
+from .dit import DiT1dDenoiser  # noqa: E402  (dit.py builds on the time embedding above)
 
-def make_denoiser(name: str, action_dim: int, cond_dim: int = 0, **kwargs) -> nn.Module:
-    """Backbone by name: ``"dql_mlp"`` (offline RL default) or ``"residual_mlp"`` (DBC)."""
-    if name not in DENOISERS:
-        raise ValueError(f"unknown denoiser {name!r}; expected one of {sorted(DENOISERS)}")
-    return DENOISERS[name](action_dim=action_dim, cond_dim=cond_dim, **kwargs)
+#: backbones that read the action as ``horizon`` tokens of ``action_dim``: built from the action's shape
+SEQUENCE_DENOISERS = {"dit": DiT1dDenoiser}
+
+
+def make_denoiser(name: str, action_dim: int, cond_dim: int = 0, *, action_shape=None, **kwargs) -> nn.Module:
+    """Backbone by name: ``"dql_mlp"`` (offline RL default), ``"residual_mlp"`` (DBC) or ``"dit"``.
+
+    ``action_dim`` is the flattened action size. ``"dit"`` also needs the chunk layout: from
+    ``action_shape`` (``(horizon, action_dim)``; the actor passes its own, and a 1-D shape is a chunk
+    of one), or ``horizon=`` in ``kwargs``. The MLPs ignore ``action_shape``.
+
+    Example:
+        >>> from torchrl_cdp.nn import make_denoiser
+        >>> net = make_denoiser("dit", 16 * 7, 10, action_shape=(16, 7), d_model=64, num_layers=2, num_heads=4)
+        >>> net.horizon, net.action_dim, net.input_dim
+        (16, 7, 112)
+    """
+    if name in DENOISERS:
+        return DENOISERS[name](action_dim=action_dim, cond_dim=cond_dim, **kwargs)
+    if name not in SEQUENCE_DENOISERS:
+        raise ValueError(f"unknown denoiser {name!r}; expected one of {sorted(DENOISERS) + sorted(SEQUENCE_DENOISERS)}")
+    horizon = kwargs.pop("horizon", None)
+    if action_shape is not None:
+        shape = tuple(int(d) for d in action_shape)
+        if math.prod(shape) != action_dim:
+            raise ValueError(f"action_shape {shape} holds {math.prod(shape)} numbers, but action_dim is {action_dim}")
+        shape_horizon = math.prod(shape[:-1])
+        if horizon is not None and horizon != shape_horizon:
+            raise ValueError(f"horizon={horizon} does not match action_shape {shape} (horizon {shape_horizon})")
+        horizon = shape_horizon
+    horizon = 1 if horizon is None else int(horizon)
+    if horizon < 1 or action_dim % horizon:
+        raise ValueError(f"{name!r} needs action_dim ({action_dim}) to be horizon ({horizon}) x per-step size")
+    return SEQUENCE_DENOISERS[name](action_dim // horizon, horizon, cond_dim, **kwargs)

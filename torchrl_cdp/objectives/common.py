@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from tensordict import TensorDictBase
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE, check_contraction_args, contraction_penalty, penalty_times
 
@@ -48,13 +49,21 @@ class ContractionSettings:
 
 
 def _check_finite(name, x):
+    if isinstance(x, TensorDictBase):  # multi-key observation: every floating-point entry (images are uint8)
+        for key, value in x.items(True, True):
+            if isinstance(value, torch.Tensor) and value.is_floating_point():
+                _check_finite(f"{name} entry {key!r}", value)
+        return
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} holds non-finite values (NaN or inf); check the dataset and its normalisation")
 
 
-def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | None):
+def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | TensorDictBase | None):
     """Per-sample denoising loss of ``actor`` on a batch: MSE on the noise (``prediction="epsilon"``)
-    or on the clean action (``"sample"``), averaged over action dimensions.
+    or on the clean action (``"sample"``), averaged over action dimensions. ``observation`` is a
+    tensor or, for an actor with a TensorDict-reading ``observation_encoder``, a TensorDict; it is
+    encoded once, and the contraction term reuses that condition (held fixed: the Jacobian is in
+    the noisy action only, while the parameters, encoder's included, still get its gradient).
 
     Returns ``(loss [B], flat action [B, D], noise, t [B], cond)``; the contraction term reuses them.
     """

@@ -34,6 +34,11 @@ class DBCLoss(LossModule):
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks in the input are honoured
             as in every TorchRL loss (:attr:`loss_mask_key`).
 
+    An actor that reads several keys (an ``observation_encoder`` over cameras and low-dim state, see
+    :class:`~torchrl_cdp.nn.ObservationEncoder`) is conditioned on ``tensordict.select(*actor.in_keys)``:
+    the loss then reads the actor's ``in_keys`` (rename them on the actor) instead of
+    ``tensor_keys.observation``, and :attr:`in_keys` lists them.
+
     Returns (``forward``): a TensorDict with ``loss_diffusion``, ``loss_contraction`` (already
     multiplied by ``contraction_coef``) and detached diagnostics ``lambda_max`` (mean of the
     penalised operator's ``lambda_max``; NaN when the coefficient is 0) and
@@ -92,8 +97,13 @@ class DBCLoss(LossModule):
         # no value estimator; refresh in_keys so dispatch reads the renamed keys
         self._set_in_keys()
 
+    def _observation_keys(self) -> list:
+        """What the actor is conditioned on: its ``in_keys`` if it reads several, else ``tensor_keys.observation``."""
+        actor_keys = list(getattr(getattr(self, "actor_network", None), "in_keys", None) or [])
+        return actor_keys if len(actor_keys) > 1 else [self.tensor_keys.observation]
+
     def _set_in_keys(self):
-        self._in_keys = [self.tensor_keys.observation, self.tensor_keys.action]
+        self._in_keys = [*self._observation_keys(), self.tensor_keys.action]
 
     @property
     def in_keys(self):
@@ -108,13 +118,16 @@ class DBCLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         conditioned = getattr(self.actor_network, "obs_shape", None) != (0,)
-        required = (self.tensor_keys.action, self.tensor_keys.observation) if conditioned else (self.tensor_keys.action,)
-        for key in required:
+        obs_keys = self._observation_keys() if conditioned else []
+        for key in (self.tensor_keys.action, *obs_keys):
             if key not in tensordict.keys(True):
                 raise KeyError(f"DBCLoss expected key {key!r} in the input tensordict, found "
                                f"{sorted(map(str, tensordict.keys(True, True)))}; use loss.set_keys(...) to rename")
         action = tensordict.get(self.tensor_keys.action)
-        observation = tensordict.get(self.tensor_keys.observation) if conditioned else None
+        if len(obs_keys) > 1:
+            observation = tensordict.select(*obs_keys)
+        else:
+            observation = tensordict.get(obs_keys[0]) if obs_keys else None
         settings = self.contraction
         with self.actor_network_params.to_module(self.actor_network):
             actor = self.actor_network
