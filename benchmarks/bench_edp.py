@@ -15,7 +15,10 @@ drift in machine load hits them alike; ratios are ratios of medians. Configurati
   (this project before the CPU work of issue 3);
 - ``EDP``: this project's defaults (:class:`torchrl_cdp.nn.activations.Mish`, fused Adam);
 - ``CDP step_map, all 256``: the default contraction term on every sample of the batch, its time
-  mapped into the late 10% of diffusion time;
+  mapped into the late 10% of diffusion time (samples whose solver step already contracts by more
+  than beta cost only a no-grad Jacobian: ``objectives.common.contraction_term``);
+- ``CDP step_map, all 256, beta 0.99``: the same with a threshold every sample violates, the worst
+  case of the hinge;
 - ``CDP step_map, 26 samples``: the term on 26 samples, the expected number the authors' code
   penalises (it keeps the samples of the batch whose ``t`` falls in the late 10%);
 - ``CDP frobenius_x0, 26 samples``: the authors' loss form, same count.
@@ -107,6 +110,9 @@ def build_cases() -> list[Case]:
         Case("EDP, torch Mish, Adam", edp_iteration_fn(torch_mish=True, fused_adam=False), {"role": "before"}),
         Case("EDP", edp_iteration_fn(), {"role": "edp"}),
         Case(f"CDP step_map, all {BATCH}", edp_iteration_fn(**cdp, contraction_type="step_map"), {"role": "cdp_all"}),
+        Case(f"CDP step_map, all {BATCH}, beta 0.99 (every sample violates)",
+             edp_iteration_fn(**cdp, contraction_type="step_map", contraction_threshold=0.99),
+             {"role": "cdp_all_violating"}),
         Case(f"CDP step_map, {AUTHORS_PENALISED} samples",
              edp_iteration_fn(**cdp, contraction_type="step_map", contraction_batch_size=AUTHORS_PENALISED),
              {"role": "cdp_authors_count"}),
@@ -127,7 +133,7 @@ def summarise(cases: list[Case]) -> dict:
         "speedup_vs_before": by_role["before"]["median_ms"] / edp,
         "ratio_target": TARGETS["ratio"],
     }
-    for role in ("cdp_all", "cdp_authors_count", "cdp_authors_form"):
+    for role in ("cdp_all", "cdp_all_violating", "cdp_authors_count", "cdp_authors_form"):
         checks[f"ratio_{role}"] = by_role[role]["ratio_to_edp"]
         checks[f"ratio_{role}_met"] = by_role[role]["ratio_to_edp"] <= TARGETS["ratio"]
     return {"rows": rows, "checks": checks}
@@ -143,7 +149,7 @@ def print_table(result: dict) -> None:
     c = result["checks"]
     print(f"EDP {c['edp_ms']:.1f} ms (target <= {c['edp_target_ms']:.1f}: {'met' if c['edp_target_met'] else 'MISSED'});"
           f" {c['speedup_vs_before']:.2f}x faster than with torch Mish + default Adam")
-    for role in ("cdp_all", "cdp_authors_count", "cdp_authors_form"):
+    for role in ("cdp_all", "cdp_all_violating", "cdp_authors_count", "cdp_authors_form"):
         ok = "met" if c[f"ratio_{role}_met"] else "MISSED"
         print(f"CDP/EDP {role}: {c[f'ratio_{role}']:.2f}x (target <= {c['ratio_target']}: {ok})")
 

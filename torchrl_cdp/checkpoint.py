@@ -219,15 +219,18 @@ class CheckpointManager:
         self._name = re.compile(rf"{re.escape(prefix)}_(\d+)\.pt")
 
     def path_for(self, step: int) -> Path:
-        """The file name of the checkpoint at ``step``."""
-        return self.directory / f"{self.prefix}_{step:08d}.pt"
+        """The file name of the checkpoint at ``step`` (an int >= 0)."""
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+            raise ValueError(f"checkpoint step must be an int >= 0, got {step!r}")
+        return self.directory / f"{self.prefix}_{int(step):08d}.pt"
 
     def save(self, step: int, state: dict[str, Any]) -> Path:
         """Atomically write the checkpoint of ``step``, then delete the oldest beyond ``keep_last``."""
+        path = self.path_for(step)  # checks step before anything is touched
         self.directory.mkdir(parents=True, exist_ok=True)
         for stale in self.directory.glob(f".{self.prefix}_*.tmp"):
             stale.unlink(missing_ok=True)
-        path = save_checkpoint(self.path_for(step), state)
+        path = save_checkpoint(path, state)
         if self.keep_last is not None:
             for old in self.checkpoints()[: -self.keep_last]:
                 old.unlink(missing_ok=True)
@@ -311,7 +314,10 @@ def state_of(**objects: Any) -> dict[str, Any]:
 def load_state_into(state: dict[str, Any], **objects: Any) -> None:
     """Restore named objects from ``state`` in place (the inverse of :func:`state_of`).
 
-    Plain values cannot be restored in place: read them from ``state`` directly.
+    Plain values cannot be restored in place: read them from ``state`` directly. A missing entry,
+    or one that ``load_state_dict`` refuses (a module of another shape, missing keys), raises
+    :class:`CheckpointError` naming the entry; tensors of another dtype are cast, as
+    ``load_state_dict`` does.
 
     Examples:
         >>> from torch import nn
@@ -326,7 +332,12 @@ def load_state_into(state: dict[str, Any], **objects: Any) -> None:
         if isinstance(obj, torch.Generator):
             obj.set_state(state[name])
         elif hasattr(obj, "load_state_dict"):
-            obj.load_state_dict(state[name])
+            try:
+                obj.load_state_dict(state[name])
+            except (RuntimeError, KeyError, ValueError) as err:
+                # torch's "size mismatch for weight ..." / "Missing key(s)", with the entry that failed
+                raise CheckpointError(f"cannot restore {name!r} ({type(obj).__name__}) from the checkpoint: "
+                                      f"{str(err).strip()}") from err
         else:
             raise TypeError(
                 f"cannot restore {name!r} in place: {type(obj).__name__} has no load_state_dict; "

@@ -217,6 +217,10 @@ def _as_action_scale(action_scale, action_shape) -> tuple[torch.Tensor, torch.Te
     if isinstance(action_scale, Bounded):
         low, high = action_scale.space.low, action_scale.space.high
     elif isinstance(action_scale, Mapping):
+        missing = [key for key in ("low", "high") if key not in action_scale]
+        if missing:
+            raise PolicyFileError(f"action_scale dict lacks {missing}; expected keys 'low' and 'high', "
+                                  f"got {sorted(map(str, action_scale))}")
         low, high = action_scale["low"], action_scale["high"]
     else:
         try:
@@ -248,7 +252,9 @@ class DeployedPolicy(TensorDictModuleBase):
     (``[*batch, num_samples, *action_shape]`` with ``num_samples``): a float32 numpy array for numpy
     or list input, a tensor on the input's device and of its floating dtype for tensor input.
     ``policy(tensordict)`` reads the raw observation at ``in_keys[0]`` and writes the raw action at
-    ``out_keys[0]``, as any TorchRL policy.
+    ``out_keys[0]``, as any TorchRL policy. An observation of the wrong shape, of a non-numeric dtype
+    or holding NaN / inf raises ``ValueError``; an actor with clip bounds keeps every action within
+    them (mapped into ``action_scale``).
 
     Args:
         actor: the trained actor (it sees normalised observations and produces normalised actions).
@@ -346,10 +352,19 @@ class DeployedPolicy(TensorDictModuleBase):
                              f"[*batch, *{self.observation_shape}], got {tuple(obs.shape)}")
         if num_samples is not None and (not isinstance(num_samples, int) or num_samples < 1):
             raise ValueError(f"num_samples must be a positive int or None, got {num_samples!r}")
+        if not bool(torch.isfinite(obs).all()):
+            raise ValueError("observation holds NaN or inf values: a deployed policy refuses them rather than "
+                             "return NaN actions")
         deterministic = self._is_deterministic(deterministic)
+        count = math.prod(obs.shape[: obs.ndim - n]) * (num_samples or 1)
+        shape = (count, self.actor.action_numel)
+        if noise is not None and (not isinstance(noise, torch.Tensor) or noise.numel() != math.prod(shape)
+                                  or not noise.is_floating_point()):
+            got = (f"shape {tuple(noise.shape)}, dtype {noise.dtype}" if isinstance(noise, torch.Tensor)
+                   else type(noise).__name__)
+            raise ValueError(f"noise must be a floating-point tensor of {list(shape)} latents (one per action drawn), "
+                             f"got {got}")
         if noise is None:  # drawn here, so the actor does not read TorchRL's process-wide exploration type
-            count = math.prod(obs.shape[: obs.ndim - n]) * (num_samples or 1)
-            shape = (count, self.actor.action_numel)
             noise = (torch.zeros(shape, device=ref.device, dtype=ref.dtype) if deterministic else
                      self.actor.temperature * torch.randn(shape, generator=generator, dtype=ref.dtype).to(ref.device))
         # DDPM draws noise at every step and still reads the exploration type

@@ -52,6 +52,10 @@ def batched_jacobian(fn: BatchedFn, x: torch.Tensor, mode: str = "fwd") -> torch
     """
     if mode not in ("fwd", "rev"):
         raise ValueError(f"mode must be 'fwd' or 'rev', got {mode!r}")
+    if x.ndim != 2:
+        raise ValueError(f"x must be a batch of vectors [B, d], got shape {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise ValueError(f"x must be a floating-point tensor, got dtype {x.dtype}")
     if mode == "fwd":
         basis = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device).unsqueeze(1).expand(-1, *x.shape)
         if _use_autograd(x):

@@ -129,6 +129,23 @@ def check_contraction_args(contraction_type: str, threshold: float, num_power_it
         raise ValueError(f"num_probes must be >= 1, got {num_probes}")
 
 
+def _check_points(noisy_action: torch.Tensor, t: torch.Tensor) -> None:
+    """ValueError unless ``noisy_action`` is a floating ``[B, d]`` tensor and ``t`` holds 1 or ``B`` times.
+
+    Values are not checked (that would synchronise with the device): NaN inputs give NaN
+    penalties, and times outside ``(0, 1]`` are outside the schedule (``t = 0`` gives NaN).
+    """
+    if not isinstance(noisy_action, torch.Tensor) or noisy_action.ndim != 2:
+        shape = tuple(noisy_action.shape) if isinstance(noisy_action, torch.Tensor) else type(noisy_action).__name__
+        raise ValueError(f"noisy_action must be a [B, d] tensor (flatten action chunks first), got {shape}")
+    if not noisy_action.is_floating_point():
+        raise ValueError(f"noisy_action must be a floating-point tensor, got dtype {noisy_action.dtype}")
+    numel = t.numel() if isinstance(t, torch.Tensor) else 1
+    if numel not in (1, noisy_action.shape[0]):
+        raise ValueError(f"t must hold one time or one per sample ({noisy_action.shape[0]}), got shape "
+                         f"{tuple(t.shape)}")
+
+
 # --- the penalty ----------------------------------------------------------------------------------
 
 def contraction_penalty(eps_fn, noisy_action: torch.Tensor, t: torch.Tensor, schedule: VPSchedule, *,
@@ -156,6 +173,7 @@ def contraction_penalty(eps_fn, noisy_action: torch.Tensor, t: torch.Tensor, sch
         variants, ``J_x0_sym`` for ``*_x0`` and of the step map ``M_sym`` for ``step_map``.
     """
     check_contraction_args(contraction_type, threshold, num_power_iterations, estimator, num_probes)
+    _check_points(noisy_action, t)
     x, d = noisy_action, noisy_action.shape[-1]
     beta = float(threshold)
     alpha = schedule.alpha(t).reshape(-1, 1)

@@ -60,6 +60,12 @@ def transitions_from_d4rl_arrays(arrays: dict[str, np.ndarray]) -> TensorDict:
             f"D4RL data lacks keys {missing}; expected {list(D4RL_KEYS)} "
             f"(+ optional {list(D4RL_OPTIONAL_KEYS)}), found {sorted(arrays)}"
         )
+    for key in (*D4RL_KEYS, *D4RL_OPTIONAL_KEYS):
+        if key in arrays:
+            dtype = np.asarray(arrays[key]).dtype
+            if not (np.issubdtype(dtype, np.number) or np.issubdtype(dtype, np.bool_)) or np.issubdtype(
+                    dtype, np.complexfloating):
+                raise ValueError(f"D4RL key {key!r} must hold real numbers, got dtype {dtype}")
     observations = np.asarray(arrays["observations"])
     if observations.ndim < 1 or observations.shape[0] == 0:
         raise ValueError(f"D4RL 'observations' must be a non-empty [N, obs_dim] array, got shape {observations.shape}")
@@ -137,6 +143,8 @@ def load_d4rl_transitions(path: str | os.PathLike) -> TensorDict:
             f"D4RL file {path} not found; download the original D4RL HDF5 file "
             "(URLs in d4rl/infos.py, e.g. hopper-medium-replay-v2) and pass its local path"
         )
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"D4RL file {path} is not an HDF5 file (no HDF5 signature); pass an original D4RL .hdf5 file")
     with h5py.File(path, "r") as file:
         present = [key for key in (*D4RL_KEYS, *D4RL_OPTIONAL_KEYS) if key in file]
         missing = [key for key in D4RL_KEYS if key not in file]

@@ -302,6 +302,21 @@ def average_return(
     return float(np.mean(returns))
 
 
+def _check_generation_args(steps: Any, seed: Any, action_noise: Any, num_reference_episodes: Any) -> None:
+    """ValueError naming the first bad generation setting, before any env is made or step collected."""
+    def is_int(value):
+        return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+    if not (is_int(steps) and steps >= 1):
+        raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+    if not (is_int(seed) and seed >= 0):
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    if not (isinstance(action_noise, (int, float)) and math.isfinite(action_noise) and action_noise >= 0):
+        raise ValueError(f"action_noise must be a finite number >= 0, got {action_noise!r}")
+    if not (is_int(num_reference_episodes) and num_reference_episodes >= 1):
+        raise ValueError(f"num_reference_episodes must be an int >= 1, got {num_reference_episodes!r}")
+
+
 def generate_pointmaze_dataset(
     maze: str,
     steps: int,
@@ -328,6 +343,7 @@ def generate_pointmaze_dataset(
     """
     import minari
 
+    _check_generation_args(steps, seed, action_noise, num_reference_episodes)
     dataset_id = dataset_id or pointmaze_dataset_id(maze, steps, seed)
     root = datasets_root(root)
     if (root / dataset_id).exists():
@@ -400,6 +416,7 @@ def ensure_pointmaze_dataset(
         >>> ensure_pointmaze_dataset("umaze", 300, root, num_reference_episodes=1, progress=False)
         'torchrl_cdp/pointmaze/umaze-300steps-seed0-v0'
     """
+    _check_generation_args(steps, seed, 0.5, num_reference_episodes)
     dataset_id = pointmaze_dataset_id(maze, steps, seed)
     path = datasets_root(root) / dataset_id
     if not path.exists():

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from typing import Literal
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import (
@@ -40,7 +41,8 @@ REQUIRED_TRANSITION_KEYS = (
 
 
 def check_transitions(transitions: TensorDictBase) -> TensorDictBase:
-    """Raise ``ValueError`` naming the missing key or wrong shape/dtype; return the input.
+    """Raise ``ValueError`` naming the missing key, wrong shape/dtype, an empty set or the first
+    non-finite (NaN / inf) value; return the input.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -56,6 +58,8 @@ def check_transitions(transitions: TensorDictBase) -> TensorDictBase:
     if transitions.batch_dims != 1:
         raise ValueError(f"transitions must have batch size [N], got {list(transitions.batch_size)}")
     n = transitions.batch_size[0]
+    if n == 0:
+        raise ValueError("transitions are empty (0 rows): the dataset (or the data_fraction kept of it) has no steps")
     for key in (("next", "reward"), ("next", "done"), ("next", "terminated"), ("next", "truncated")):
         shape = tuple(transitions.get(key).shape)
         if shape != (n, 1):
@@ -72,6 +76,14 @@ def check_transitions(transitions: TensorDictBase) -> TensorDictBase:
             f"{tuple(transitions.get('observation').shape)} vs "
             f"{tuple(transitions.get(('next', 'observation')).shape)}"
         )
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
+        finite = torch.isfinite(transitions.get(key)).reshape(n, -1).all(-1)
+        if not bool(finite.all()):
+            bad = (~finite).nonzero().flatten()
+            raise ValueError(
+                f"{key} holds NaN or inf in {bad.numel()} of {n} rows (first at row {int(bad[0])}); "
+                "clean the dataset or drop those transitions before training"
+            )
     return transitions
 
 
@@ -135,10 +147,13 @@ def make_offline_replay_buffer(
         >>> len(rb), rb.sample()["observation"].shape
         (6, torch.Size([4, 1]))
     """
-    if transitions.batch_dims != 1 or transitions.numel() == 0:
-        raise ValueError(f"transitions must be a non-empty [N] TensorDict, got {list(transitions.batch_size)}")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    # TensorDict.numel() is 1 for batch size [0]: test the batch size itself
+    if transitions.batch_dims != 1 or transitions.batch_size[0] == 0:
+        raise ValueError(
+            f"transitions must be a non-empty [N] TensorDict, got batch size {list(transitions.batch_size)}"
+        )
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
     size = transitions.batch_size[0]
     if storage == "memory":
         backend = LazyTensorStorage(size, device=device)

@@ -327,6 +327,8 @@ def _check_obs(demo, name: str, path: Path, length: int, obs_keys, image_keys, i
                 "(the number of actions)"
             )
     for key in obs_keys:
+        if not (np.issubdtype(obs[key].dtype, np.number) or np.issubdtype(obs[key].dtype, np.bool_)):
+            raise ValueError(f"obs key {key!r} in data/{name} of {path} must hold numbers, got dtype {obs[key].dtype}")
         if len(obs[key].shape) > 2:
             raise ValueError(
                 f"obs key {key!r} has shape {obs[key].shape} in data/{name} of {path}: not low-dim "
@@ -500,6 +502,11 @@ def load_robomimic(
         },
         batch_size=[total],
     )
+    finite = torch.isfinite(data.get("action")).all(-1)
+    if not bool(finite.all()):
+        bad = (~finite).nonzero().flatten()
+        raise ValueError(f"actions of {path} hold NaN or inf in {bad.numel()} of {total} steps (first at row "
+                         f"{int(bad[0])}, {demos[int(np.searchsorted(starts, int(bad[0]), side='right')) - 1]})")
     if action_noise > 0:
         if action_bounds == "data":
             action = data.get("action")
@@ -576,7 +583,7 @@ class EpisodeWindowTransform(Transform):
         for name, value in (("obs_steps", obs_steps), ("horizon", horizon)):
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if data.batch_dims != 1 or data.numel() == 0:
+        if data.batch_dims != 1 or data.batch_size[0] == 0:
             raise ValueError(f"data must be a non-empty [N] TensorDict, got batch size {list(data.batch_size)}")
         missing = [key for key in (*obs_keys, "action", "episode", "step") if key not in data.keys()]
         if missing:

@@ -69,20 +69,45 @@ class ObservationNormStats:
     eps: float = 1e-3
 
     def __post_init__(self) -> None:
+        for name in ("mean", "std"):  # numbers and (nested) lists become float32 tensors
+            value = getattr(self, name)
+            if not isinstance(value, torch.Tensor):
+                try:
+                    value = torch.as_tensor(value, dtype=torch.float32)
+                except (TypeError, ValueError, RuntimeError) as err:
+                    raise TypeError(f"{name} must be a tensor or a sequence of numbers, got {type(value).__name__}: "
+                                    f"{err}") from None
+                object.__setattr__(self, name, value)
         if self.mean.shape != self.std.shape:
             raise ValueError(
                 f"mean and std must have the same shape, got {tuple(self.mean.shape)} "
                 f"and {tuple(self.std.shape)}"
             )
-        if not self.eps > 0:
-            raise ValueError(f"eps must be > 0, got {self.eps}")
+        if not (isinstance(self.eps, (int, float)) and self.eps > 0 and math.isfinite(self.eps)):
+            raise ValueError(f"eps must be a finite number > 0, got {self.eps!r}")
+        if not bool(torch.isfinite(self.mean).all()):
+            raise ValueError(f"mean must be finite, got {self.mean} (NaN or inf in the observations?)")
+        if not bool((torch.isfinite(self.std) & (self.std >= 0)).all()):
+            raise ValueError(f"std must be finite and >= 0, got {self.std}")
 
     @classmethod
     def from_transitions(
         cls, transitions: TensorDictBase, key: NestedKey = "observation", eps: float = 1e-3
     ) -> ObservationNormStats:
-        """Mean and (population) std of ``transitions[key]`` over the batch dimension."""
-        values = transitions.get(key).to(torch.float64).flatten(0, transitions.batch_dims - 1)
+        """Mean and (population) std of ``transitions[key]`` over the batch dimension.
+
+        Raises ``KeyError`` for a missing ``key`` and ``ValueError`` for no rows or non-finite values.
+        """
+        values = transitions.get(key, None)
+        if values is None:
+            raise KeyError(f"transitions have no {key!r} entry to take statistics of; found "
+                           f"{sorted(map(str, transitions.keys(True, True)))}")
+        if transitions.batch_size.numel() == 0:
+            raise ValueError(f"cannot take observation statistics of empty transitions (batch size "
+                             f"{list(transitions.batch_size)})")
+        if not bool(torch.isfinite(values).all()):
+            raise ValueError(f"{key!r} holds NaN or inf values: clean the dataset before taking its statistics")
+        values = values.to(torch.float64).flatten(0, transitions.batch_dims - 1)
         mean = values.mean(0).to(torch.float32)
         std = values.std(0, correction=0).to(torch.float32)
         return cls(mean=mean, std=std, eps=eps)
@@ -92,10 +117,20 @@ class ObservationNormStats:
         """Divisor used by :meth:`normalize`: ``std + eps``."""
         return self.std + self.eps
 
+    def _checked(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` as a float tensor (integer observations become float32) ending with the stats' shape."""
+        n = self.mean.ndim
+        if x.ndim < n or tuple(x.shape[x.ndim - n:]) != tuple(self.mean.shape):
+            raise ValueError(f"observations must end with the stats' shape {tuple(self.mean.shape)}, "
+                             f"got {tuple(x.shape)}")
+        return x if x.is_floating_point() else x.to(torch.float32)
+
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        x = self._checked(x)
         return (x - self.mean.to(x)) / self.scale.to(x)
 
     def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        x = self._checked(x)
         return x * self.scale.to(x) + self.mean.to(x)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -148,7 +183,11 @@ def normalize_observations(
     """
     out = transitions.copy()
     for key in keys:
-        out.set(key, stats.normalize(transitions.get(key)))
+        value = transitions.get(key, None)
+        if value is None:
+            raise KeyError(f"normalize_observations: transitions have no {key!r} entry; found "
+                           f"{sorted(map(str, transitions.keys(True, True)))} (pass keys=... to choose)")
+        out.set(key, stats.normalize(value))
     return out
 
 

@@ -84,6 +84,15 @@ def clipped(x0_fn: X0Fn, low: torch.Tensor | float | None, high: torch.Tensor | 
     return fn
 
 
+def _check_grid(ts: torch.Tensor) -> None:
+    """ValueError unless ``ts`` is a 1-D grid of at least 2 times, strictly decreasing, ending above 0
+    (the values are checked on CPU grids only: on an accelerator the check would wait for the device)."""
+    if ts.ndim != 1 or ts.shape[0] < 2:
+        raise ValueError(f"ts must be a 1-D time grid of at least 2 times (one solver step), got shape {tuple(ts.shape)}")
+    if ts.device.type == "cpu" and not bool(((ts[1:] < ts[:-1]).all() & (ts[-1] > 0)).item()):
+        raise ValueError(f"ts must decrease strictly from t_max to a t_end > 0 (VPSchedule.time_grid), got {ts.tolist()}")
+
+
 def _full(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return t.to(x.dtype).expand(x.shape[0])
 
@@ -110,6 +119,7 @@ def sample_dpmsolver_2m(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule
     ``x_{i+1} = (sigma_{i+1}/sigma_i) x_i - alpha_{i+1} expm1(-h) D_i`` with
     ``D_i = (1 + 1/(2r)) x0_i - 1/(2r) x0_{i-1}``, ``r = h_{i-1}/h_i`` (``D_0 = x0_0``).
     """
+    _check_grid(ts)
     alphas, sigmas, lams = schedule.alpha(ts), schedule.sigma(ts), schedule.log_snr(ts)
     # the per-step coefficients for the whole grid at once, with the same elementwise ops as
     # per step (same values): a dozen scalar-tensor ops per step dominated small-batch sampling
@@ -138,6 +148,7 @@ def sample_ddim(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSche
     Identical to first-order DPM-Solver++; its step map ``x_i -> x_{i+1}`` is the one the
     ``"step_map"`` contraction loss bounds (:func:`step_map_coefficients`).
     """
+    _check_grid(ts)
     alphas, sigmas = schedule.alpha(ts), schedule.sigma(ts)
     traj = ([], []) if return_trajectory else None
     x0 = None
@@ -156,6 +167,7 @@ def sample_ddpm(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSche
 
     ``noise=False`` uses the posterior mean (deterministic); the last step never adds noise.
     """
+    _check_grid(ts)
     alphas, sigmas = schedule.alpha(ts), schedule.sigma(ts)
     traj = ([], []) if return_trajectory else None
     x0 = None
@@ -177,6 +189,7 @@ def sample_ddpm(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSche
 def sample_euler(x0_fn: X0Fn, x: torch.Tensor, ts: torch.Tensor, schedule: VPSchedule, *,
                  return_trajectory: bool = False):
     """Euler integration of the probability-flow ODE ``da/dt = f(t) a + h(t) eps_theta(a, t)`` (paper eq. 4)."""
+    _check_grid(ts)
     traj = ([], []) if return_trajectory else None
     x0 = None
     for i in range(len(ts) - 1):

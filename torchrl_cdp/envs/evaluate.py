@@ -53,6 +53,13 @@ def episode_statistics(rollout: TensorDictBase, success_key: str = "success") ->
         >>> stats["return"].tolist(), stats["length"].tolist()
         ([2.0, 4.0], [2, 4])
     """
+    for key in (("next", "done"), ("next", "reward")):
+        if key not in rollout.keys(True):
+            raise KeyError(f"episode_statistics needs {key!r} in the rollout; found "
+                           f"{sorted(map(str, rollout.keys(True, True)))}")
+    if rollout.batch_dims not in (1, 2) or rollout.shape[-1] == 0:
+        raise ValueError(f"episode_statistics needs a rollout of batch size [T] or [num_envs, T] with T >= 1, "
+                         f"got {list(rollout.batch_size)}")
     if rollout.batch_dims == 1:
         rollout = rollout.unsqueeze(0)
     rollout = rollout.reshape(-1, rollout.shape[-1])
@@ -76,6 +83,25 @@ def episode_statistics(rollout: TensorDictBase, success_key: str = "success") ->
         completed = next_td.get("tasks_completed").reshape(*rollout.shape, -1)[..., 0]
         stats["tasks_completed"] = completed.gather(-1, end.unsqueeze(-1)).squeeze(-1)
     return stats
+
+
+def _check_actions(rollout: TensorDictBase, env: EnvBase) -> None:
+    """Refuse a rollout whose actions hold NaN or inf: its returns say nothing about the policy.
+
+    Out-of-range actions are not refused: they reach the env as the policy wrote them (PointMaze
+    clips them, MuJoCo clamps the control to ``ctrlrange`` but charges the raw action's cost).
+    """
+    for key in env.action_keys:
+        action = rollout.get(key, None)
+        if action is None or not action.is_floating_point():
+            continue
+        finite = torch.isfinite(action).reshape(*rollout.shape, -1).all(-1)
+        if not bool(finite.all()):
+            raise ValueError(
+                f"the policy wrote NaN or inf to {key!r} in {int((~finite).sum())} of {finite.numel()} steps "
+                "of the evaluation rollout; the env's returns would be meaningless (check the observation "
+                "normalisation and the policy's weights)"
+            )
 
 
 def evaluate_policy(
@@ -139,7 +165,8 @@ def evaluate_policy(
             # one env: stop at its done; several: all run the horizon (torchrl's partial
             # steps, break_when_all_done, fail on nested dict observations in 0.14.1)
             rollout = env.rollout(max_steps, policy, break_when_any_done=num_envs == 1)
-            num_env_steps += rollout.numel()
+            _check_actions(rollout, env)
+            num_env_steps += rollout.batch_size.numel()
             for name, value in episode_statistics(rollout, success_key).items():
                 if value is not None:
                     parts.setdefault(name, []).append(value.cpu())

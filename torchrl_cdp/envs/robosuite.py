@@ -718,7 +718,10 @@ def evaluate_chunked_policy(
             for t in range(max_steps):
                 if t % action_steps == 0:
                     query = TensorDict(history, batch_size=[num_envs], device=env.device)
-                    chunk = policy(query).get("action")
+                    chunk = policy(query).get("action", None)
+                    if chunk is None:
+                        raise KeyError("the policy wrote no 'action' entry into the query tensordict "
+                                       f"(keys {sorted(map(str, query.keys(True, True)))})")
                     num_policy_calls += 1
                     if chunk.shape[0] != num_envs or chunk.ndim != 3 or chunk.shape[-1] != act_dim:
                         raise ValueError(
@@ -730,6 +733,9 @@ def evaluate_chunked_policy(
                             f"policy returned a chunk of {chunk.shape[1]} actions, "
                             f"fewer than action_steps={action_steps}"
                         )
+                    if chunk.is_floating_point() and not bool(torch.isfinite(chunk).all()):
+                        raise ValueError("policy returned NaN or inf actions; the episode would be meaningless "
+                                         "(check the observation normalisation and the policy's weights)")
                 action = chunk[:, t % action_steps].to(env.device)
                 if batched:
                     td.set("action", action)

@@ -37,7 +37,8 @@ _MAZE_SIZES = ("umaze", "medium", "large")
 def normalized_score(returns: Any, ref_min: float, ref_max: float) -> Any:
     """D4RL normalized score ``100 (R - ref_min) / (ref_max - ref_min)``.
 
-    ``returns`` is a number (gives a float), a numpy array or a tensor (same type back).
+    ``returns`` is a number (gives a float), a numpy array or a tensor (same type back); a list
+    or tuple gives a numpy array. NaN returns give NaN scores; scores are not clipped to [0, 100].
 
     Examples:
         >>> normalized_score(3234.3, *D4RL_REF_SCORES["hopper"])
@@ -49,10 +50,17 @@ def normalized_score(returns: Any, ref_min: float, ref_max: float) -> Any:
     if not ref_max > ref_min:
         raise ValueError(f"normalized score needs ref_max > ref_min, got ref_min={ref_min}, ref_max={ref_max}")
     scale = 100.0 / (ref_max - ref_min)
+    if isinstance(returns, (list, tuple)):
+        returns = np.asarray(returns)
     if isinstance(returns, torch.Tensor):
         return (returns.to(torch.float64) - ref_min) * scale
     if isinstance(returns, np.ndarray):
+        if not (np.issubdtype(returns.dtype, np.number) or np.issubdtype(returns.dtype, np.bool_)):
+            raise TypeError(f"returns must hold numbers, got an array of dtype {returns.dtype}")
         return (returns.astype(np.float64) - ref_min) * scale
+    if isinstance(returns, (str, bytes)) or not isinstance(returns, (int, float, np.number)):
+        raise TypeError(f"returns must be a number, a sequence of numbers, an array or a tensor, "
+                        f"got {type(returns).__name__}: {returns!r}")
     return (float(returns) - ref_min) * scale
 
 
@@ -128,6 +136,11 @@ def reference_scores(
 
             dataset = open_minari_dataset(name, root)
     else:
+        if not hasattr(dataset_or_env_id, "storage"):
+            raise TypeError(
+                "dataset_or_env_id must be a Minari dataset id, a minari.MinariDataset or a gymnasium env id; "
+                f"got {type(dataset_or_env_id).__name__}"
+            )
         dataset = dataset_or_env_id
         name = dataset.spec.dataset_id
     if dataset is not None:

@@ -151,6 +151,10 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             action_low, action_high = leaf.space.low, leaf.space.high
         self.register_buffer("action_low", None if action_low is None else self._bound(action_low))
         self.register_buffer("action_high", None if action_high is None else self._bound(action_high))
+        if self.action_low is not None and self.action_high is not None and not bool(
+                (self.action_low <= self.action_high).all()):
+            raise ValueError(f"action_low must be <= action_high everywhere, got action_low={self.action_low.tolist()} "
+                             f"and action_high={self.action_high.tolist()}")
 
     # --- helpers -----------------------------------------------------------------------------
 
@@ -162,7 +166,20 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
     def spec(self):
         return self._spec
 
+    def _dtype(self) -> torch.dtype:
+        """The dtype of the denoiser's parameters, which every input must have."""
+        param = next(self.denoiser.parameters(), None)
+        return param.dtype if param is not None else torch.get_default_dtype()
+
+    def _check_dtype(self, name: str, x: torch.Tensor) -> None:
+        if not torch.is_floating_point(x):
+            raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+        if x.dtype != self._dtype():
+            raise ValueError(f"{name} has dtype {x.dtype} but the actor's parameters are {self._dtype()}: cast the "
+                             f"input (TorchRL's DoubleToFloat for env observations) or the actor (actor.to(...))")
+
     def _flat_action(self, a: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
+        self._check_dtype("action", a)
         n = len(self.action_shape)
         if tuple(a.shape[a.ndim - n:]) != self.action_shape:
             raise ValueError(f"action must end with shape {self.action_shape}, got {tuple(a.shape)}")
@@ -182,8 +199,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         if isinstance(observation, TensorDictBase):
             raise TypeError(f"a TensorDict observation (keys {sorted(map(str, observation.keys(True, True)))}) needs "
                             "an observation_encoder that reads it; this actor has none")
-        if not torch.is_floating_point(observation):
-            raise ValueError(f"observation must be a floating-point tensor, got dtype {observation.dtype}")
+        self._check_dtype("observation", observation)
         if self.obs_shape is None:  # custom denoiser without obs_dim: flatten the last dim only
             return observation.reshape(-1, observation.shape[-1]), observation.shape[:-1]
         n = len(self.obs_shape)
@@ -194,7 +210,11 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
 
     def _times(self, t, batch_numel, ref) -> torch.Tensor:
         t = torch.as_tensor(t, dtype=ref.dtype, device=ref.device)
-        return t.expand(batch_numel) if t.numel() == 1 else t.reshape(batch_numel)
+        if t.numel() == 1:
+            return t.expand(batch_numel)
+        if t.numel() != batch_numel:
+            raise ValueError(f"t must hold one time or one per sample ({batch_numel}), got shape {tuple(t.shape)}")
+        return t.reshape(batch_numel)
 
     def model_output(self, noisy_flat: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
         """Raw backbone output on flattened actions ``[B, D]``, times ``[B]`` and conditions ``[B, C]``."""
@@ -280,12 +300,14 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             x = self.initial_noise((n, self.action_numel), device=ref.device, dtype=ref.dtype,
                                    generator=generator, temperature=temperature)
         else:
-            x = noise.reshape(-1, self.action_numel)
+            if not torch.is_floating_point(noise):
+                raise ValueError(f"noise must be a floating-point tensor, got dtype {noise.dtype}")
+            x = noise.to(device=ref.device, dtype=ref.dtype).reshape(-1, self.action_numel)
             if x.shape[0] != n:
                 raise ValueError(f"noise holds {x.shape[0]} latents of size {self.action_numel}, expected {n}")
         solver = solver or self.solver
         sampler = get_sampler(solver)
-        ts = self._time_grid(num_steps or self.num_steps, x.dtype, x.device)
+        ts = self._time_grid(self.num_steps if num_steps is None else num_steps, x.dtype, x.device)
         ts = ts.clone() if return_trajectory else ts  # the trajectory hands ts to the caller
         x0_fn = self.x0_fn(cond)
         # DDPM draws noise at every step: seed it with ``generator``, and keep it off outside RANDOM

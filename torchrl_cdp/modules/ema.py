@@ -40,9 +40,18 @@ class EMA(nn.Module):
         self._source = [module]  # a list, so the source is not registered as a submodule
         self.module = copy.deepcopy(module).requires_grad_(False)
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
+        self._signature = _signature(self.module)
 
     @torch.no_grad()
     def update(self) -> None:
+        """Move the copy towards the source. The source must keep the structure it had when the EMA was
+        made (same parameter and buffer names, shapes and dtypes): ``ValueError`` names the first entry
+        that changed. NaN or inf weights of the source are averaged in as they are."""
+        # checked every time (about 25 us): lerp_ would broadcast a source entry of a smaller shape silently
+        if _signature(self._source[0]) != self._signature:
+            raise ValueError(f"EMA.update: the source module changed since the EMA was made: "
+                             f"{_structure_change(self._source[0], self.module)}; build a new EMA after "
+                             "changing the model's layers, dtype or buffers")
         source = TensorDict.from_module(self._source[0])
         target = TensorDict.from_module(self.module)
         n = int(self.num_updates)
@@ -54,3 +63,23 @@ class EMA(nn.Module):
 
     def forward(self, *args, **kwargs):
         return self.module(*args, **kwargs)
+
+
+def _signature(module: nn.Module) -> tuple:
+    return tuple((name, value.shape, value.dtype) for name, value in module.state_dict(keep_vars=True).items())
+
+
+def _structure_change(source: nn.Module, target: nn.Module) -> str:
+    """The first entry whose name, shape or dtype differs between the source and the EMA copy."""
+    source_items, target_items = source.state_dict(keep_vars=True), target.state_dict(keep_vars=True)
+    if source_items.keys() != target_items.keys():
+        added = sorted(source_items.keys() - target_items.keys())
+        removed = sorted(target_items.keys() - source_items.keys())
+        return f"entries added {added}, removed {removed}"
+    for key, s in source_items.items():
+        t = target_items[key]
+        if s.shape != t.shape:
+            return f"{key!r} has shape {tuple(s.shape)}, the EMA copy {tuple(t.shape)}"
+        if s.dtype != t.dtype:
+            return f"{key!r} has dtype {s.dtype}, the EMA copy {t.dtype}"
+    return "the entries are in another order"

@@ -6,7 +6,13 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from ..contraction.losses import DEFAULT_CONTRACTION_TYPE, check_contraction_args, contraction_penalty, penalty_times
+from ..contraction.losses import (
+    AUTO_EXACT_MAX_DIM,
+    DEFAULT_CONTRACTION_TYPE,
+    check_contraction_args,
+    contraction_penalty,
+    penalty_times,
+)
 
 __all__ = ["ContractionSettings", "diffusion_loss", "contraction_term"]
 
@@ -68,6 +74,8 @@ def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | Tens
     Returns ``(loss [B], flat action [B, D], noise, t [B], cond)``; the contraction term reuses them.
     """
     flat, batch = actor._flat_action(action)
+    if flat.shape[0] == 0:
+        raise ValueError(f"empty batch: action has shape {tuple(action.shape)}; the loss needs at least one sample")
     _check_finite("action", flat)
     if observation is not None:
         _check_finite("observation", observation)
@@ -86,15 +94,39 @@ def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | Tens
 
 def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond, settings: ContractionSettings):
     """Per-sample contraction loss ``[b]`` and ``lambda_max`` ``[b]`` on the first ``settings.batch_size``
-    samples, at times mapped into the penalised window, with the same data and noise."""
+    samples, at times mapped into the penalised window, with the same data and noise.
+
+    The ``step_map`` hinge with exact Jacobians (``d <= 16`` under ``"auto"``) is computed in two passes
+    on the CPU: ``lambda_max`` of every sample without a graph, then the differentiable term on the
+    samples that violate the bound only. The others contribute exactly 0 to the loss and to the
+    gradient either way, so the result is the same, and most samples satisfy the bound once the
+    sampler contracts (``benchmarks/bench_edp.py``). On other devices one pass is kept: the
+    selection would synchronise with the host every step.
+    """
     b = flat.shape[0] if settings.batch_size is None else min(settings.batch_size, flat.shape[0])
     flat, noise, t = flat[:b], noise[:b], t[:b]
     cond = cond[:b] if cond is not None else None
     tc = penalty_times(t, settings.time_fraction, actor.schedule.t_eps)
     noisy, _ = actor.add_noise(flat, tc, noise)
-    return contraction_penalty(
-        lambda a: actor.eps_from_condition(a, tc, cond), noisy, tc, actor.schedule,
-        contraction_type=settings.contraction_type, threshold=settings.threshold,
-        num_power_iterations=settings.num_power_iterations, estimator=settings.estimator,
-        num_probes=settings.num_probes, num_solver_steps=settings.num_solver_steps,
-    )
+
+    def penalty(x, times, condition):
+        return contraction_penalty(
+            lambda a: actor.eps_from_condition(a, times, condition), x, times, actor.schedule,
+            contraction_type=settings.contraction_type, threshold=settings.threshold,
+            num_power_iterations=settings.num_power_iterations, estimator=settings.estimator,
+            num_probes=settings.num_probes, num_solver_steps=settings.num_solver_steps,
+        )
+
+    exact = settings.estimator == "exact" or (settings.estimator == "auto" and noisy.shape[-1] <= AUTO_EXACT_MAX_DIM)
+    if not (settings.contraction_type == "step_map" and exact and torch.is_grad_enabled()
+            and noisy.device.type == "cpu"):
+        return penalty(noisy, tc, cond)
+    with torch.no_grad():
+        hinge, lam = penalty(noisy, tc, cond)
+    active = (hinge > 0).nonzero().squeeze(-1)
+    out = torch.zeros_like(hinge)
+    if active.numel():
+        sub_cond = cond[active] if cond is not None else None
+        sub_hinge, _ = penalty(noisy[active], tc[active], sub_cond)
+        out = out.index_put((active,), sub_hinge)
+    return out, lam

@@ -25,7 +25,7 @@ from torchrl.objectives.utils import (
 from torchrl.objectives.value import ValueEstimatorBase
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
-from .common import ContractionSettings, contraction_term, diffusion_loss
+from .common import ContractionSettings, _check_finite, contraction_term, diffusion_loss
 
 __all__ = ["EDPLoss"]
 
@@ -312,6 +312,22 @@ class EDPLoss(LossModule):
         if tuple(action.shape[action.ndim - len(shape):]) != shape:
             raise ValueError(f"action must end with the actor's action shape {shape}, got {tuple(action.shape)}")
 
+    def _check_transitions(self, tensordict: TensorDictBase) -> None:
+        """ValueError naming a reward / done entry of the wrong shape or dtype, or a non-finite one."""
+        action = tensordict.get(self.tensor_keys.action)
+        batch = tuple(action.shape[: action.ndim - len(self.actor_network.action_shape)])
+        keys = self.tensor_keys
+        for key in (("next", keys.reward), ("next", keys.done), ("next", keys.terminated)):
+            value = tensordict.get(key)
+            if tuple(value.shape) != (*batch, 1):
+                raise ValueError(f"{key} must have shape {[*batch, 1]} (one value per transition), "
+                                 f"got {tuple(value.shape)}")
+        for key in (("next", keys.done), ("next", keys.terminated)):
+            if tensordict.get(key).dtype != torch.bool:
+                raise ValueError(f"{key} must be torch.bool, got {tensordict.get(key).dtype}")
+        for key in (("next", keys.reward), ("next", keys.observation)):
+            _check_finite(str(key), tensordict.get(key))
+
     def _q_values(self, tensordict: TensorDictBase, action: torch.Tensor, params) -> torch.Tensor:
         """``[E, *batch]`` values of every ensemble member at the observations of ``tensordict`` and ``action``."""
         n = len(self.actor_network.action_shape)
@@ -411,6 +427,7 @@ class EDPLoss(LossModule):
         ``state_action_value`` and ``target_value``.
         """
         self._check_input(tensordict, self._qvalue_keys())
+        self._check_transitions(tensordict)
         source = tensordict
         tensordict = self._batched(tensordict)
         weights = self._maybe_get_priority_weight(tensordict)
