@@ -141,6 +141,20 @@ def test_task_observation_dims(task, obs_dim, object_dim, act_dim):
         env.close()
 
 
+def test_can_reset_observation_holds_the_relative_pose():
+    # robosuite's reset() returns Can_to_robot0_eef_pos/quat as zeros before their first update; the
+    # datasets (and robomimic) hold the real values, so the env re-reads the observables after a reset
+    env = make_robomimic_env("can", seed=0)
+    try:
+        obs = env.reset()["observation"]
+        object_state = obs[9:]  # eef pos 3 + quat 4 + gripper 2, then the object: relative pose first
+        assert object_state[:7].abs().sum() > 0.1
+        raw = env.robosuite_env._get_observations(force_update=True)
+        torch.testing.assert_close(object_state, torch.as_tensor(raw["object-state"], dtype=torch.float32))
+    finally:
+        env.close()
+
+
 def test_obs_key_order_follows_the_argument(lift_env):
     keys = ("robot0_gripper_qpos", "robot0_eef_pos")
     env = RobosuiteEnv("Lift", obs_keys=keys, max_episode_steps=5, seed=0)

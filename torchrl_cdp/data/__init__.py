@@ -33,6 +33,11 @@ from torchrl_cdp.data.robomimic import (
     load_robomimic,
     make_robomimic_replay_buffer,
 )
+from torchrl_cdp.data.scripted_demos import (
+    ensure_robomimic_dataset,
+    generate_robomimic_dataset,
+    robomimic_dataset_path,
+)
 from torchrl_cdp.data.replay_buffer import make_offline_replay_buffer, prepare_transitions
 from torchrl_cdp.data.transforms import (
     REWARD_FAMILIES,
@@ -54,6 +59,9 @@ __all__ = [
     "list_robomimic_demos",
     "load_robomimic",
     "make_robomimic_replay_buffer",
+    "ensure_robomimic_dataset",
+    "generate_robomimic_dataset",
+    "robomimic_dataset_path",
     "REWARD_FAMILIES",
     "ObservationNormStats",
     "PointMazeExpert",

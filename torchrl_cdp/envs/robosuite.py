@@ -468,7 +468,17 @@ class RobosuiteEnv(EnvBase):
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        self._raw_obs = self._env.reset()
+        self._env.reset()
+        # robosuite 1.5's reset() computes the observables once, in an order where some read cache
+        # entries not written yet (PickPlaceCan's Can_to_robot0_eef_pos/quat come out as zeros); the
+        # datasets hold their real values (observations extracted from states), so read them again. A
+        # forced update also advances each observable's sampling timer by one model timestep, which would
+        # shift every later observation by a substep: the timers are put back.
+        observables = self._env._observables.values()
+        timers = [obs._time_since_last_sample for obs in observables]
+        self._raw_obs = self._env._get_observations(force_update=True)
+        for obs, timer in zip(observables, timers):
+            obs._time_since_last_sample = timer
         self._num_steps = 0
         false = functools.partial(torch.zeros, 1, dtype=torch.bool, device=self.device)
         done = {"done": false(), "terminated": false(), "truncated": false()}
