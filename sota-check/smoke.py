@@ -1,15 +1,18 @@
 """Smoke mode of the sota-check, and the log checker of its full runs.
 
-    python sota-check/smoke.py                      # CI: tiny EDP + CDP multirun on a local PointMaze dataset
+    python sota-check/smoke.py                      # CI: tiny EDP + CDP and DBC + CDP multiruns on local data
+    python sota-check/smoke.py --only imitation     # one of the two (offline, imitation)
     python sota-check/smoke.py --check DIR [--steps N] [--require eval/normalized_score ...]
 
-The smoke mode runs ``examples/offline_rl/edp_cdp.py`` as the task scripts do (a Hydra multirun
-over ``loss.contraction_coef=0,<gamma>``), with tiny networks, a 2000-step PointMaze UMaze dataset
-generated in a temporary Minari folder and 20 gradient steps, then checks the logs and aggregates
-them: under a minute on 2 CPU cores. ``--check`` only checks runs that exist (``run_all.sh`` calls
-it after each task). Every run folder (one holding ``.hydra/config.yaml``) must have logged every
-metric that its config implies (:func:`torchrl_cdp.training.required_metrics`, plus ``--require``),
-finite, up to its final step. Exit status 0 when all is well, 1 otherwise (the problems are printed).
+The smoke mode runs the examples as the task scripts do (a Hydra multirun over
+``loss.contraction_coef=0,<gamma>``) with tiny networks and a few gradient steps, then checks the logs
+and aggregates them: ``examples/offline_rl/edp_cdp.py`` on a 2000-step PointMaze UMaze dataset
+generated in a temporary Minari folder (20 steps), and ``examples/imitation/dbc_cdp.py`` on 4
+scripted Lift demos generated in a temporary folder (20 steps, short robosuite evaluations); both
+together took 40 s on 2 CPU cores here. ``--check`` only checks runs that exist (the task scripts call it after
+each task). Every run folder (one holding ``.hydra/config.yaml``) must have logged every metric that
+its config implies (:func:`run_required_metrics`, plus ``--require``), finite, up to its final step.
+Exit status 0 when all is well, 1 otherwise (the problems are printed).
 """
 from __future__ import annotations
 
@@ -23,11 +26,12 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from torchrl_cdp.training import check_scalars, read_scalars, required_metrics
+from torchrl_cdp.training import CDP_METRICS, check_scalars, read_scalars, required_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "offline_rl" / "edp_cdp.py"
-AGGREGATE = ROOT / "examples" / "offline_rl" / "aggregate.py"
+IMITATION_EXAMPLE = ROOT / "examples" / "imitation" / "dbc_cdp.py"
+AGGREGATE = ROOT / "examples" / "offline_rl" / "aggregate.py"  # groups any example's runs by dataset and gamma
 SMOKE_STEPS = 20
 SMOKE_OVERRIDES = [
     "loss.contraction_coef=0,0.1", "seed=0",
@@ -39,6 +43,43 @@ SMOKE_OVERRIDES = [
 ]
 # a PointMaze run also reports a normalized score and a success rate
 SMOKE_REQUIRED = ["eval/normalized_score", "eval/success_rate"]
+IMITATION_SMOKE_OVERRIDES = [
+    "loss.contraction_coef=0,0.01", "seed=0", "replay_buffer.scripted_demos=4", "replay_buffer.batch_size=32",
+    f"optim.gradient_steps={SMOKE_STEPS}", "logger.log_interval=10", "logger.eval_iter=10",
+    "logger.checkpoint_interval=10", "logger.eval_episodes=2", "logger.eval_envs=2", "env.max_episode_steps=20",
+    "logger.diagnostic_states=4", "logger.progress_bar=false", "loss.contraction_batch_size=16", "loss.ema_start=5",
+    "network.hidden_dim=32", "network.num_steps=4", "network.num_extra_steps=2",
+]
+
+#: what every run of ``examples/imitation/dbc_cdp.py`` logs, at every log step and at the last one
+IMITATION_TRAIN_METRICS = ("train/loss_diffusion", "train/loss_contraction", "train/lr", "train/steps_per_s")
+#: ... and at every evaluation and at the last step, when it evaluates (``logger.eval_episodes > 0``)
+IMITATION_EVAL_METRICS = ("eval/success_rate", "eval/return", "eval/episode_length", "eval/num_episodes")
+
+
+def is_imitation_run(config: dict) -> bool:
+    """A run of ``examples/imitation/dbc_cdp.py`` (its config has the top-level ``obs`` key), not of ``edp_cdp.py``."""
+    return "obs" in config
+
+
+def run_required_metrics(config: dict) -> list[str]:
+    """The metrics a run with this (Hydra) config must have logged, for either example.
+
+    Examples:
+        >>> run_required_metrics({"obs": "lowdim", "loss": {"contraction_coef": 0.0},
+        ...                       "logger": {"eval_episodes": 0, "diagnostic_states": 16}})
+        ['train/loss_diffusion', 'train/loss_contraction', 'train/lr', 'train/steps_per_s']
+    """
+    if not is_imitation_run(config):
+        return required_metrics(config)
+    names = list(IMITATION_TRAIN_METRICS)
+    if float(config["loss"]["contraction_coef"]) > 0:
+        names += CDP_METRICS
+    if config["logger"].get("eval_episodes"):
+        names += IMITATION_EVAL_METRICS
+        if config["logger"].get("diagnostic_states"):
+            names.append("eval/sampler_sensitivity")
+    return names
 
 
 def find_runs(root: Path) -> list[Path]:
@@ -59,31 +100,48 @@ def check_runs(root: Path, *, steps: int | None = None, require: list[str] = ())
         except ValueError as error:  # a malformed row or a metric logged twice
             problems.append(f"{run}: {error}")
             continue
-        required = list(dict.fromkeys([*required_metrics(config), *require]))
+        required = list(dict.fromkeys([*run_required_metrics(config), *require]))
         problems += [f"{run}: {p}" for p in check_scalars(scalars, required, final_step=final_step)]
     return problems
 
 
-def run_smoke(work: Path, launcher: str) -> list[str]:
-    out = work / "multirun"
-    env = {**os.environ, "MINARI_DATASETS_PATH": str(work / "minari"), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, str(EXAMPLE), "-m", f"hydra/launcher={launcher}", f"hydra.sweep.dir={out}",
-           *SMOKE_OVERRIDES]
+def _smoke_multirun(label: str, example: Path, out: Path, env: dict, overrides: list[str],
+                    require: list[str], work: Path, launcher: str) -> list[str]:
+    """One tiny multirun over two gammas of ``example`` into ``out``, its log check and its aggregation."""
+    cmd = [sys.executable, str(example), "-m", f"hydra/launcher={launcher}", f"hydra.sweep.dir={out}", *overrides]
     print("+", " ".join(cmd), flush=True)
     proc = subprocess.run(cmd, env=env, cwd=work, capture_output=True, text=True)
     if proc.returncode != 0:
-        return [f"the smoke multirun failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}"]
-    problems = check_runs(out, steps=SMOKE_STEPS, require=SMOKE_REQUIRED)
+        return [f"the {label} smoke multirun failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}"]
+    problems = check_runs(out, steps=SMOKE_STEPS, require=require)
     if len(find_runs(out)) != 2:
-        problems.append(f"expected 2 runs (EDP and CDP) under {out}, found {len(find_runs(out))}")
+        problems.append(f"expected 2 runs ({label}) under {out}, found {len(find_runs(out))}")
     agg = subprocess.run([sys.executable, str(AGGREGATE), str(out)], capture_output=True, text=True, env=env)
     if agg.returncode != 0:
-        problems.append(f"aggregate.py failed (exit {agg.returncode}): {agg.stderr[-2000:]}")
+        problems.append(f"aggregate.py failed on the {label} runs (exit {agg.returncode}): {agg.stderr[-2000:]}")
     else:
         print(agg.stdout, end="")
         rows = [line for line in agg.stdout.splitlines() if line.startswith("| ") and "dataset" not in line]
         if len(rows) != 2:
-            problems.append(f"aggregate.py gave {len(rows)} table rows, expected 2 (EDP, CDP):\n{agg.stdout}")
+            problems.append(f"aggregate.py gave {len(rows)} table rows, expected 2 ({label}):\n{agg.stdout}")
+    return problems
+
+
+SMOKES = ("offline", "imitation")
+
+
+def run_smoke(work: Path, launcher: str, only: str | None = None) -> list[str]:
+    """The offline-RL smoke (into ``work/multirun``) and the imitation smoke (``work/multirun_imitation``)."""
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(work / "minari"), "OMP_NUM_THREADS": "1"}
+    problems = []
+    if only in (None, "offline"):
+        problems += _smoke_multirun("EDP and CDP", EXAMPLE, work / "multirun", env, SMOKE_OVERRIDES,
+                                    SMOKE_REQUIRED, work, launcher)
+    if only in (None, "imitation"):
+        # the first run generates the scripted demos in a temporary folder (under a lock), the second reuses them
+        overrides = [*IMITATION_SMOKE_OVERRIDES, f"replay_buffer.root={work / 'robomimic'}"]
+        problems += _smoke_multirun("DBC and CDP", IMITATION_EXAMPLE, work / "multirun_imitation", env, overrides,
+                                    [], work, launcher)
     return problems
 
 
@@ -94,6 +152,7 @@ def main(argv=None) -> int:
     parser.add_argument("--require", nargs="*", default=[], help="metrics required besides the config's")
     parser.add_argument("--launcher", default="basic", help="Hydra launcher of the smoke multirun (basic, joblib)")
     parser.add_argument("--workdir", type=Path, default=None, help="keep the smoke run here (default: a temp folder)")
+    parser.add_argument("--only", choices=SMOKES, default=None, help="run one of the two smoke multiruns")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     if args.check is not None:
@@ -101,10 +160,10 @@ def main(argv=None) -> int:
         what = f"check of {args.check}"
     elif args.workdir is not None:
         args.workdir.mkdir(parents=True, exist_ok=True)
-        problems, what = run_smoke(args.workdir.resolve(), args.launcher), "smoke run"
+        problems, what = run_smoke(args.workdir.resolve(), args.launcher, args.only), "smoke run"
     else:
         with tempfile.TemporaryDirectory(prefix="cdp_smoke_") as work:
-            problems, what = run_smoke(Path(work), args.launcher), "smoke run"
+            problems, what = run_smoke(Path(work), args.launcher, args.only), "smoke run"
     for problem in problems:
         print(f"FAIL: {problem}", file=sys.stderr)
     status = "FAILED" if problems else "passed"

@@ -1,5 +1,5 @@
-"""sota-check: the smoke mode passes, its log checker fails on non-finite or missing metrics, and the task
-scripts run the paper's settings (checked on their dry-run commands)."""
+"""sota-check: the smoke mode passes (offline RL and imitation), its log checker fails on non-finite or missing
+metrics, and the task scripts run the paper's settings (checked on their dry-run commands)."""
 import importlib.util
 import os
 import subprocess
@@ -19,6 +19,13 @@ TABLE6 = {
     "antmaze_medium_play": 0.001, "antmaze_medium_diverse": 0.001,
 }
 ETA = {"kitchen": 0.005, "antmaze_medium_play": 2.0, "antmaze_medium_diverse": 3.0}  # MuJoCo: 1 (METHOD.md 5)
+# paper Table 2 (imitation entries) with Table 5's gammas: low-dim lift/can/square/transport 0.01/0.1/1.0/0.1,
+# image lift/can 0.01/0.001, the same gamma for the MLP and the DiT denoiser
+TABLE2_GAMMA = {
+    "lift_lowdim_mlp": 0.01, "lift_lowdim_dit": 0.01, "can_lowdim_mlp": 0.1, "can_lowdim_dit": 0.1,
+    "square_lowdim_mlp": 1.0, "square_lowdim_dit": 1.0, "transport_lowdim_mlp": 0.1, "transport_lowdim_dit": 0.1,
+    "lift_image_dit": 0.01, "can_image_dit": 0.001,
+}
 
 
 def load_smoke():
@@ -50,10 +57,12 @@ def complete_metrics(coef: float, steps: int = 20) -> dict:
 @pytest.mark.slow
 def test_smoke_mode_passes(tmp_path):
     proc = subprocess.run(["bash", str(SOTA / "run_all.sh"), "--smoke", "--workdir", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300, env={**os.environ, "PYTHON": sys.executable})
+                          capture_output=True, text=True, timeout=480, env={**os.environ, "PYTHON": sys.executable})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "smoke run passed" in proc.stdout
     assert (tmp_path / "multirun" / "results.md").read_text().count("| pointmaze") == 2  # EDP and CDP rows
+    imitation = (tmp_path / "multirun_imitation" / "results.md").read_text()
+    assert imitation.count("| scripted/lift") == 2 and "success rate" in imitation  # DBC and CDP rows
 
 
 def test_checker_accepts_complete_logs(tmp_path):
@@ -126,3 +135,79 @@ def test_log_helpers_docstrings_and_a_line_cut_by_a_kill(tmp_path):
     assert training.truncate_scalars(tmp_path / "run", 20) == 1
     assert path.read_text() == "10,0.5\n20,0.25\n"
     assert training.truncate_scalars(tmp_path / "run", 20) == 0
+
+
+def imitation_config(coef: float, eval_episodes: int = 2, steps: int = 20) -> str:
+    return (f"obs: lowdim\nloss:\n  contraction_coef: {coef}\nlogger:\n  eval_episodes: {eval_episodes}\n"
+            f"  diagnostic_states: 4\noptim:\n  gradient_steps: {steps}\n")
+
+
+def test_checker_knows_what_an_imitation_run_logs(tmp_path):
+    import doctest
+
+    smoke = load_smoke()
+    assert doctest.testmod(smoke).failed == 0
+    names = smoke.run_required_metrics({"obs": "image", "loss": {"contraction_coef": 0.01},
+                                        "logger": {"eval_episodes": 50, "diagnostic_states": 16}})
+    assert {"train/loss_diffusion", "train/lambda_max", "eval/success_rate", "eval/sampler_sensitivity"} <= set(names)
+    assert "train/loss_qvalue" not in names  # the offline-RL metrics belong to edp_cdp.py runs
+    dbc = smoke.run_required_metrics({"obs": "lowdim", "loss": {"contraction_coef": 0},
+                                      "logger": {"eval_episodes": 50, "diagnostic_states": 16}})
+    assert "train/lambda_max" not in dbc and "eval/success_rate" in dbc
+    complete = {name: [(10, 1.0), (20, 0.5)] for name in names}
+    run = write_run(tmp_path / "ok" / "0", 0.01, complete)
+    (run / ".hydra" / "config.yaml").write_text(imitation_config(0.01))
+    assert smoke.check_runs(tmp_path / "ok") == []
+    del complete["eval/success_rate"]
+    run = write_run(tmp_path / "missing" / "0", 0.01, complete)
+    (run / ".hydra" / "config.yaml").write_text(imitation_config(0.01))
+    assert smoke.check_runs(tmp_path / "missing")[0].endswith("metric 'eval/success_rate' is missing")
+
+
+def test_imitation_task_scripts_run_the_papers_settings():
+    scripts = sorted(SOTA.glob("run_dbc_cdp_*.sh"))
+    assert sorted(p.stem.removeprefix("run_dbc_cdp_") for p in scripts) == sorted(TABLE2_GAMMA)
+    for script in scripts:
+        entry = script.stem.removeprefix("run_dbc_cdp_")
+        task, obs, denoiser = entry.split("_")
+        proc = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=60,
+                              env={**os.environ, "DRY_RUN": "1", "ROBOMIMIC_DIR": "/data/rm", "OUT": "/tmp/out"})
+        assert proc.returncode == 0, proc.stderr
+        assert proc.stdout.split()[1].endswith("examples/imitation/dbc_cdp.py")
+        args = dict(arg.split("=", 1) for arg in proc.stdout.split() if "=" in arg)
+        dbc, cdp = args["loss.contraction_coef"].split(",")
+        assert float(dbc) == 0 and float(cdp) == TABLE2_GAMMA[entry]
+        assert args["seed"] == "0,1,2" and args["resume"] == "true" and args["hydra.sweep.dir"] == f"/tmp/out/{entry}"
+        assert args["optim.gradient_steps"] == "200000" and args["logger.eval_iter"] == "20000"
+        assert args["dataset"] == f"/data/rm/{task}/ph/{'low_dim' if obs == 'lowdim' else 'image'}_v15.hdf5"
+        assert args["obs"] == obs and args["loss.contraction_type"] == "frobenius_x0"
+        assert args["loss.contraction_time_fraction"] == "1.0" and args["loss.contraction_batch_size"] == "null"
+        assert (args["replay_buffer.batch_size"], args["loss.ema_decay"], args["replay_buffer.obs_steps"]) == (
+            "512", "0.995", "2")
+        assert (args["network.num_steps"], args["network.num_extra_steps"], args["logger.eval_episodes"]) == (
+            "15", "8", "50")
+        if denoiser == "mlp":  # DBC: residual MLP 512 wide, one action per call
+            assert (args["network.denoiser"], args["network.hidden_dim"], args["optim.lr"]) == ("residual_mlp", "512",
+                                                                                             "1e-3")
+            assert (args["replay_buffer.horizon"], args["replay_buffer.action_steps"]) == ("1", "1")
+        else:  # DiT 384 x 6 x 12 over 16-step chunks, 8 executed
+            assert (args["network.denoiser"], args["network.dit.d_model"], args["network.dit.num_layers"],
+                    args["network.dit.num_heads"]) == ("dit", "384", "6", "12")
+            assert (args["replay_buffer.horizon"], args["replay_buffer.action_steps"]) == ("16", "8")
+        if obs == "image":
+            assert args["network.image_width"] == "1.0" and args["network.crop_size"] == "76"
+
+
+def test_run_all_selects_task_families_and_reports_unknown_tasks():
+    env = {**os.environ, "DRY_RUN": "1", "OUT": "/tmp/out"}
+    proc = subprocess.run(["bash", str(SOTA / "run_all.sh"), "imitation", "hopper_medium"], capture_output=True,
+                          text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.count("examples/imitation/dbc_cdp.py") == 10
+    assert proc.stdout.count("examples/offline_rl/edp_cdp.py") == 1
+    assert "11 task(s), 0 failed" in proc.stdout
+    proc = subprocess.run(["bash", str(SOTA / "run_all.sh"), "lift_lowdim_unet"], capture_output=True, text=True,
+                          timeout=60, env=env)
+    assert proc.returncode == 1
+    assert "unknown task lift_lowdim_unet (no run_edp_cdp_lift_lowdim_unet.sh or run_dbc_cdp_lift_lowdim_unet.sh" \
+        in proc.stderr
