@@ -24,19 +24,38 @@ JOBS="${JOBS:-2}"
 D4RL_DIR="${D4RL_DIR:-$HOME/.d4rl/datasets}"
 OUT="${OUT:-$ROOT/multirun/sota-check}"
 
+# LAUNCHER_ARGS: the Hydra overrides that select $LAUNCHER (shared by run_task and run_all.sh's run_dbc_task)
+set_launcher_args() {
+  case "$LAUNCHER" in
+    joblib) LAUNCHER_ARGS=(hydra/launcher=joblib "hydra.launcher.n_jobs=$JOBS") ;;
+    submitit_slurm) LAUNCHER_ARGS=(hydra/launcher=submitit_slurm "hydra.launcher.timeout_min=${TIMEOUT_MIN:-2880}"
+                                   "hydra.launcher.max_num_timeout=${MAX_NUM_TIMEOUT:-5}") ;;
+    *) LAUNCHER_ARGS=("hydra/launcher=$LAUNCHER") ;;
+  esac
+}
+
+# finish_task NAME DIR STATUS [REQUIRED_METRIC]: check the logs and aggregate them (unless the runs were
+# submitted to a cluster: then run the same two commands later), append "<name>=success|error" to
+# $OUT/report.log, and return the status
+finish_task() {
+  local name=$1 dir=$2 status=$3 require=()
+  [ -n "${4:-}" ] && require=(--require "$4")
+  if [ "$status" -eq 0 ] && [ "$LAUNCHER" != submitit_slurm ]; then
+    "$PYTHON" "$ROOT/sota-check/smoke.py" --check "$dir" "${require[@]}" || status=$?
+    "$PYTHON" "$ROOT/examples/offline_rl/aggregate.py" "$dir" --last 3 || status=$?
+  fi
+  if [ "$status" -eq 0 ]; then echo "$name=success"; else echo "$name=error"; fi >> "$OUT/report.log"
+  return "$status"
+}
+
 run_task() {
   local name=$1 gamma=$2
   shift 2
-  local dir="$OUT/$name" status=0 launcher_args=()
+  local dir="$OUT/$name" status=0
   mkdir -p "$OUT"
-  case "$LAUNCHER" in
-    joblib) launcher_args=(hydra/launcher=joblib "hydra.launcher.n_jobs=$JOBS") ;;
-    submitit_slurm) launcher_args=(hydra/launcher=submitit_slurm "hydra.launcher.timeout_min=${TIMEOUT_MIN:-2880}"
-                                   "hydra.launcher.max_num_timeout=${MAX_NUM_TIMEOUT:-5}") ;;
-    *) launcher_args=("hydra/launcher=$LAUNCHER") ;;
-  esac
+  set_launcher_args
   # shellcheck disable=SC2206  # EXTRA and SLURM_ARGS are lists of overrides
-  local cmd=("$PYTHON" "$ROOT/examples/offline_rl/edp_cdp.py" -m "${launcher_args[@]}" ${SLURM_ARGS:-}
+  local cmd=("$PYTHON" "$ROOT/examples/offline_rl/edp_cdp.py" -m "${LAUNCHER_ARGS[@]}" ${SLURM_ARGS:-}
     "hydra.sweep.dir=$dir" "loss.contraction_coef=0,$gamma" "seed=$SEEDS" resume=true
     "optim.gradient_steps=$STEPS" "logger.eval_iter=$EVAL_EVERY" "logger.checkpoint_interval=$EVAL_EVERY"
     loss.contraction_type=frobenius_x0 loss.contraction_time_fraction=0.1 network.hidden_dim=256
@@ -47,13 +66,7 @@ run_task() {
     return 0
   fi
   "${cmd[@]}" || status=$?
-  # with submitit the jobs run on the cluster: check and aggregate later with the same two commands
-  if [ "$status" -eq 0 ] && [ "$LAUNCHER" != submitit_slurm ]; then
-    "$PYTHON" "$ROOT/sota-check/smoke.py" --check "$dir" --require eval/normalized_score || status=$?
-    "$PYTHON" "$ROOT/examples/offline_rl/aggregate.py" "$dir" --last 3 || status=$?
-  fi
-  if [ "$status" -eq 0 ]; then echo "$name=success" >> "$OUT/report.log"; else echo "$name=error" >> "$OUT/report.log"; fi
-  return "$status"
+  finish_task "$name" "$dir" "$status" eval/normalized_score
 }
 
 # D4RL MuJoCo (HDF5 file FILE in D4RL_DIR, evaluated in the gymnasium v5 env): eta 1, rewards scaled

@@ -33,16 +33,11 @@ run_dbc_task() {
   source "$HERE/common.sh"
   local name=$1 gamma=$2
   shift 2
-  local dir="$OUT/$name" status=0 launcher_args=()
+  local dir="$OUT/$name" status=0
   mkdir -p "$OUT"
-  case "$LAUNCHER" in
-    joblib) launcher_args=(hydra/launcher=joblib "hydra.launcher.n_jobs=$JOBS") ;;
-    submitit_slurm) launcher_args=(hydra/launcher=submitit_slurm "hydra.launcher.timeout_min=${TIMEOUT_MIN:-2880}"
-                                   "hydra.launcher.max_num_timeout=${MAX_NUM_TIMEOUT:-5}") ;;
-    *) launcher_args=("hydra/launcher=$LAUNCHER") ;;
-  esac
+  set_launcher_args
   # shellcheck disable=SC2206  # EXTRA and SLURM_ARGS are lists of overrides
-  local cmd=("$PYTHON" "$ROOT/examples/imitation/dbc_cdp.py" -m "${launcher_args[@]}" ${SLURM_ARGS:-}
+  local cmd=("$PYTHON" "$ROOT/examples/imitation/dbc_cdp.py" -m "${LAUNCHER_ARGS[@]}" ${SLURM_ARGS:-}
     "hydra.sweep.dir=$dir" "loss.contraction_coef=0,$gamma" "seed=$SEEDS" resume=true
     "optim.gradient_steps=$STEPS" "logger.eval_iter=$EVAL_EVERY" "logger.checkpoint_interval=$EVAL_EVERY"
     loss.contraction_type=frobenius_x0 loss.contraction_time_fraction=1.0 loss.contraction_batch_size=null
@@ -55,13 +50,7 @@ run_dbc_task() {
     return 0
   fi
   "${cmd[@]}" || status=$?
-  # with submitit the jobs run on the cluster: check and aggregate later with the same two commands
-  if [ "$status" -eq 0 ] && [ "$LAUNCHER" != submitit_slurm ]; then
-    "$PYTHON" "$ROOT/sota-check/smoke.py" --check "$dir" || status=$?
-    "$PYTHON" "$ROOT/examples/offline_rl/aggregate.py" "$dir" --last 3 || status=$?
-  fi
-  if [ "$status" -eq 0 ]; then echo "$name=success"; else echo "$name=error"; fi >> "$OUT/report.log"
-  return "$status"
+  finish_task "$name" "$dir" "$status"
 }
 
 # Robomimic low-dim entry: $ROBOMIMIC_DIR/<task>/ph/low_dim_v15.hdf5, denoiser mlp (DBC: residual MLP 512 wide,

@@ -1,4 +1,5 @@
-"""Helpers shared by the training scripts (``examples/offline_rl``, ``sota-check``): their scalar logs.
+"""Helpers shared by the training scripts (``examples/offline_rl``, ``examples/imitation``, ``sota-check``):
+their scalar logs, and the config comparison that guards a resumed run.
 
 The scripts log with TorchRL's :class:`~torchrl.record.loggers.CSVLogger`, which writes one file per
 metric, ``<log_dir>/<exp_name>/scalars/<name>.csv``, with one ``step,value`` row per point and no
@@ -29,8 +30,8 @@ import os
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
-__all__ = ["CDP_METRICS", "RUN_METRICS", "check_scalars", "last_values", "read_scalars", "required_metrics",
-           "scalar_files", "truncate_scalars"]
+__all__ = ["CDP_METRICS", "RUN_METRICS", "check_scalars", "config_differences", "config_value", "last_values",
+           "read_scalars", "required_metrics", "scalar_files", "truncate_scalars"]
 
 Scalars = dict[str, list[tuple[int, float]]]
 
@@ -154,3 +155,32 @@ def check_scalars(scalars: Mapping[str, Sequence[tuple[int, float]]], required: 
             step, value = bad[0]
             problems.append(f"metric {name!r} has {len(bad)} non-finite value(s), first {value} at step {step}")
     return problems
+
+
+def config_differences(saved: Mapping, current: Mapping, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested config dicts (a resumed run's check).
+
+    Example:
+        >>> config_differences({"a": {"b": 1, "c": 2}, "d": 3}, {"a": {"b": 1, "c": 5}, "e": 3})
+        ['a.c', 'd', 'e']
+    """
+    out = []
+    for key in sorted(set(saved) | set(current)):
+        a, b = saved.get(key), current.get(key)
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            out += config_differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}")
+    return out
+
+
+def config_value(config: Mapping, dotted: str):
+    """``config["a"]["b"]`` for ``"a.b"`` (``None`` when absent).
+
+    Example:
+        >>> config_value({"a": {"b": 1}}, "a.b"), config_value({"a": {"b": 1}}, "a.x.y")
+        (1, None)
+    """
+    for part in dotted.split("."):
+        config = config.get(part) if isinstance(config, Mapping) else None
+    return config

@@ -77,7 +77,8 @@ from torchrl_cdp.envs.robosuite import (  # noqa: E402
     parse_env_args,
 )
 from torchrl_cdp.nn import ObservationEncoder  # noqa: E402
-from torchrl_cdp.training import truncate_scalars  # noqa: E402
+from torchrl_cdp.training import config_differences, truncate_scalars  # noqa: E402
+from torchrl_cdp.training import config_value as _get  # noqa: E402
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
 RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "network.device", "network.num_threads",
@@ -321,23 +322,6 @@ def plot_history(history: dict, path: Path, title: str) -> None:
 
 # --- config and run-folder helpers ------------------------------------------------------------------------
 
-def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two nested config dicts."""
-    out = []
-    for key in sorted(set(saved) | set(current)):
-        a, b = saved.get(key), current.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += config_differences(a, b, f"{prefix}{key}.")
-        elif a != b:
-            out.append(f"{prefix}{key}")
-    return out
-
-
-def _get(config: dict, dotted: str):
-    """``config["a"]["b"]`` for ``"a.b"`` (``None`` when absent)."""
-    for part in dotted.split("."):
-        config = config.get(part) if isinstance(config, dict) else None
-    return config
 
 
 def _slug(name) -> str:

@@ -64,7 +64,8 @@ from torchrl_cdp.data import (  # noqa: E402
     prepare_transitions,
 )
 from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores  # noqa: E402
-from torchrl_cdp.training import truncate_scalars  # noqa: E402
+from torchrl_cdp.training import config_differences, truncate_scalars  # noqa: E402
+from torchrl_cdp.training import config_value as _get  # noqa: E402
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
 RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "compile.", "network.device", "network.num_threads",
@@ -94,24 +95,6 @@ def load_transitions(cfg: DictConfig):
     return load_minari_transitions(name, root=root), name, cfg.env.name or name
 
 
-def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two nested config dicts."""
-    keys = sorted(set(saved) | set(current))
-    out = []
-    for key in keys:
-        a, b = saved.get(key), current.get(key)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += config_differences(a, b, f"{prefix}{key}.")
-        elif a != b:
-            out.append(f"{prefix}{key}")
-    return out
-
-
-def _get(config: dict, dotted: str):
-    """``config["a"]["b"]`` for ``"a.b"`` (``None`` when absent)."""
-    for part in dotted.split("."):
-        config = config.get(part) if isinstance(config, dict) else None
-    return config
 
 
 def _slug(name) -> str:

@@ -214,7 +214,9 @@ def make_robosuite_env(env_args: Mapping[str, Any] | str, *, seed: int | None = 
         >>> env.action_dim, sorted(robomimic_observation(env.reset()))[:2]
         (7, ['object', 'robot0_eef_pos'])
     """
-    import robosuite
+    from torchrl_cdp.envs.robosuite import _import_robosuite
+
+    robosuite = _import_robosuite()  # also drops robosuite's per-reset controller warning
 
     if isinstance(env_args, str):
         env_args = json.loads(env_args)
