@@ -1,6 +1,6 @@
 """Aggregate the runs of a Hydra multirun of ``edp_cdp.py`` into mean +- std tables (Markdown).
 
-    python examples/offline_rl/aggregate.py multirun/edp_cdp/<date>/<time> [--last 3] [--out table.md]
+    python examples/offline_rl/aggregate.py multirun/edp_cdp/<date>/<time> [--last 3] [--out table.md] [--plot fig.png]
 
 Every folder below the given one that holds ``.hydra/config.yaml`` is a run. A run contributes the
 last logged value of each metric (``--last K``: the mean of its last K values; for the evaluation
@@ -8,7 +8,10 @@ metrics these are evaluations), read from its CSV logs. Runs are grouped by data
 ``contraction_coef`` and any other setting that differs between runs (except the seed and logging
 settings); each group reports the mean and the standard deviation over its runs (population std,
 like the per-episode std of the evaluation). The table is printed and written to
-``<dir>/results.md`` (or ``--out``).
+``<dir>/results.md`` (or ``--out``). ``--plot`` also draws the score (normalized score, else success
+rate) and the sampler sensitivity of every group as bars with the std as error bars, one colour per
+``contraction_coef``, so CDP stands beside its baseline. Works for the runs of
+``examples/offline_rl/edp_cdp.py`` and of ``examples/imitation/dbc_cdp.py``.
 """
 from __future__ import annotations
 
@@ -79,15 +82,7 @@ def _order(key: tuple) -> tuple:
 
 
 def table(records: list[dict], last: int) -> str:
-    keys = sorted({key for r in records for key in r["config"]})
-    varying = [key for key in keys
-               if len({repr(r["config"].get(key)) for r in records}) > 1
-               and not any(key == k or (k.endswith(".") and key.startswith(k)) for k in IGNORED)]
-    always = ["dataset", "loss.contraction_coef"]
-    group_keys = always + [k for k in varying if k not in always]
-    groups: dict[tuple, list[dict]] = {}
-    for record in records:
-        groups.setdefault(tuple(record["config"].get(k) for k in group_keys), []).append(record)
+    group_keys, groups = group_records(records)
     columns = [title for title in METRICS if any(title in r["values"] for r in records)]
     header = [k.split(".")[-1] for k in group_keys] + ["runs", "steps"] + columns
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -104,11 +99,67 @@ def table(records: list[dict], last: int) -> str:
     return caption + "\n\n" + "\n".join(lines) + "\n"
 
 
+def group_records(records: list[dict]) -> tuple[list[str], dict[tuple, list[dict]]]:
+    """The grouping of :func:`table`: the keys that split groups, and the runs of each group."""
+    keys = sorted({key for r in records for key in r["config"]})
+    varying = [key for key in keys
+               if len({repr(r["config"].get(key)) for r in records}) > 1
+               and not any(key == k or (k.endswith(".") and key.startswith(k)) for k in IGNORED)]
+    always = ["dataset", "loss.contraction_coef"]
+    group_keys = always + [k for k in varying if k not in always]
+    groups: dict[tuple, list[dict]] = {}
+    for record in records:
+        groups.setdefault(tuple(record["config"].get(k) for k in group_keys), []).append(record)
+    return group_keys, groups
+
+
+def plot(records: list[dict], path: Path) -> None:
+    """Bars of mean +- std per group for the score and the sampler sensitivity, coloured by contraction_coef."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    group_keys, groups = group_records(records)
+    coef_index = group_keys.index("loss.contraction_coef")
+    coefs = sorted({key[coef_index] for key in groups})
+    settings = sorted({key[:coef_index] + key[coef_index + 1:] for key in groups}, key=_order)
+    score = next((t for t in ("normalized score", "success rate") if any(t in r["values"] for r in records)), None)
+    metrics = [m for m in (score, "sampler sensitivity") if m is not None]
+    names = [k.split(".")[-1] for i, k in enumerate(group_keys) if i != coef_index]
+    labels = [", ".join(f"{n}={v}" if n != "dataset" else str(v).split("/")[-1] for n, v in zip(names, setting))
+              for setting in settings]
+    fig, axes = plt.subplots(len(metrics), 1, figsize=(max(6.0, 1.4 * len(settings) * len(coefs)), 3.2 * len(metrics)),
+                             squeeze=False)
+    width = 0.8 / max(len(coefs), 1)
+    for ax, metric in zip(axes[:, 0], metrics):
+        for j, coef in enumerate(coefs):
+            means, stds = [], []
+            for setting in settings:
+                key = setting[:coef_index] + (coef,) + setting[coef_index:]
+                values = [r["values"][metric] for r in groups.get(key, []) if metric in r["values"]]
+                means.append(float(np.mean(values)) if values else np.nan)
+                stds.append(float(np.std(values)) if values else 0.0)
+            x = np.arange(len(settings)) + (j - (len(coefs) - 1) / 2) * width
+            ax.bar(x, means, width, yerr=stds, capsize=3, label=f"contraction_coef {coef}")
+        ax.set_xticks(np.arange(len(settings)), labels, rotation=15, ha="right", fontsize=8)
+        ax.set_ylabel(metric)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"mean ± std over seeds ({sum(len(v) for v in groups.values())} runs)")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("root", type=Path, help="a multirun folder (or any folder holding run folders)")
     parser.add_argument("--last", type=int, default=1, help="average each run's last K evaluations (default 1)")
     parser.add_argument("--out", type=Path, default=None, help="Markdown file (default <root>/results.md)")
+    parser.add_argument("--plot", type=Path, default=None, help="also draw score and sensitivity bars into this PNG")
     args = parser.parse_args(argv)
     if args.last < 1:
         parser.error(f"--last must be >= 1, got {args.last}")
@@ -129,6 +180,9 @@ def main(argv=None) -> int:
     out = args.out or args.root / "results.md"
     out.write_text(text)
     print(text, end="")
+    if args.plot is not None:
+        plot(logged, args.plot)
+        print(f"wrote {args.plot}")
     return 0
 
 

@@ -95,7 +95,10 @@ def actor_sensitivity(actor, observation: torch.Tensor, num_samples: int = 16, n
                       generator: torch.Generator | None = None) -> torch.Tensor:
     """:func:`sampler_sensitivity` of ``actor.sample`` for ``num_samples`` noises per state, ``[S * N]``."""
     d = actor.action_numel
-    z = torch.randn((observation.shape[0] * num_samples, d), generator=generator)
+    # drawn where the generator lives (a CPU generator for a CUDA actor too), then moved to the states
+    z = torch.randn((observation.shape[0] * num_samples, d), generator=generator,
+                    device=generator.device if generator is not None else observation.device)
+    z = z.to(device=observation.device, dtype=observation.dtype)
 
     def sample_fn(noise):
         return actor.sample(observation, noise=noise, num_samples=num_samples).reshape(-1, d)
