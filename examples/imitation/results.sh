@@ -26,4 +26,4 @@ for setting in ${RUN_SETTINGS:-full data10 noisy}; do  # RUN_SETTINGS="data10 no
     loss.contraction_coef=0,0.01 seed=0,1,2 \
     ${SETTINGS[$setting]} logger.eval_iter=2500 logger.eval_episodes=20 logger.progress_bar=false "$@"
 done
-"$PY" examples/offline_rl/aggregate.py "$OUT"
+"$PY" examples/offline_rl/aggregate.py "$OUT" --plot "$OUT/results.png"

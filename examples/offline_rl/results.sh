@@ -26,4 +26,4 @@ for setting in ${RUN_SETTINGS:-full data10 noisy}; do  # RUN_SETTINGS="data10 no
     dataset=pointmaze/umaze,pointmaze/medium loss.contraction_coef=0,0.1 seed=0,1,2 \
     ${SETTINGS[$setting]} logger.eval_iter=3000 logger.progress_bar=false "$@"
 done
-"$PY" examples/offline_rl/aggregate.py "$OUT"
+"$PY" examples/offline_rl/aggregate.py "$OUT" --plot "$OUT/results.png"
