@@ -5,6 +5,7 @@
 # Two processes at a time, one thread each.
 #
 #   bash examples/imitation/results.sh [OUT_DIR] [extra Hydra overrides...]
+#   GAMMA=0.1 bash examples/imitation/results.sh multirun/results_can dataset=scripted/can   # PickPlaceCan (Table 5's gamma)
 #
 # Then: python examples/offline_rl/aggregate.py OUT_DIR   (done at the end of this script)
 set -euo pipefail
@@ -23,7 +24,7 @@ for setting in ${RUN_SETTINGS:-full data10 noisy}; do  # RUN_SETTINGS="data10 no
   # shellcheck disable=SC2086
   "$PY" examples/imitation/dbc_cdp.py -m hydra/launcher=joblib hydra.launcher.n_jobs="$N_JOBS" \
     hydra.sweep.dir="$OUT/$setting" \
-    loss.contraction_coef=0,0.01 seed=0,1,2 \
+    loss.contraction_coef=0,"${GAMMA:-0.01}" seed=0,1,2 \
     ${SETTINGS[$setting]} logger.eval_iter=2500 logger.eval_episodes=20 logger.progress_bar=false "$@"
 done
 "$PY" examples/offline_rl/aggregate.py "$OUT" --plot "$OUT/results.png"
