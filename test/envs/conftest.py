@@ -12,11 +12,8 @@ TINY_ENV_ID = "TorchrlCdpTinyDict-v0"
 
 
 @pytest.fixture(autouse=True)
-def isolated_minari_root(tmp_path, monkeypatch):
-    """Point $MINARI_DATASETS_PATH at a fresh tmp dir for every test."""
-    root = tmp_path / "minari_datasets"
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
-    return root
+def _every_test_isolated(isolated_minari_root):  # the fixture lives in test/conftest.py
+    return isolated_minari_root
 
 
 @pytest.fixture(scope="session")
