@@ -288,12 +288,11 @@ def test_writer_checks_lengths(tmp_path):
 
 
 def test_offscreen_error_names_what_to_install(monkeypatch):
-    from robosuite.utils import binding_utils
+    from torchrl_cdp.envs import robosuite as robosuite_env
 
-    def no_gl(*args, **kwargs):  # what PyOpenGL raises without libOSMesa
-        raise AttributeError("'NoneType' object has no attribute 'glGetError'")
-
-    monkeypatch.setattr(binding_utils, "MjRenderContextOffscreen", no_gl)
+    # what the probe reports where PyOpenGL finds no GL library
+    monkeypatch.setattr(robosuite_env, "offscreen_rendering_problem",
+                        lambda: "AttributeError: 'NoneType' object has no attribute 'glGetError'")
     with pytest.raises(RuntimeError, match="libegl1 libgl1-mesa-dri.*libosmesa6"):
         check_offscreen_rendering()
     with pytest.raises(RuntimeError, match="offscreen rendering is unavailable"):

@@ -143,40 +143,20 @@ def robomimic_env_args(task: str, *, images: bool = False, image_size: int = 84)
         >>> args["env_kwargs"]["controller_configs"]["body_parts"]["right"]["type"]
         'OSC_POSE'
     """
-    import robosuite
+    from torchrl_cdp.envs.robosuite import robomimic_env_args as env_args_of
 
     _check_task(task)
     image_size = _check_image_size(image_size)
-    env_kwargs = dict(
-        robots="Panda",
-        controller_configs=robosuite.load_composite_controller_config(controller="BASIC"),
-        has_renderer=False,
-        has_offscreen_renderer=bool(images),
-        use_camera_obs=bool(images),
-        camera_names=list(CAMERA_NAMES),
-        camera_heights=image_size,
-        camera_widths=image_size,
-        reward_shaping=False,
-        control_freq=20,
-        horizon=TASK_HORIZONS[task],
-        ignore_done=True,
-        hard_reset=False,
-    )
-    return {
-        "env_name": ROBOMIMIC_TASKS[task],
-        "type": ROBOSUITE_ENV_TYPE,
-        "env_kwargs": env_kwargs,
-        "env_version": robosuite.__version__,
-    }
+    # the env wrapper's builder: a dataset and the env that evaluates it share one definition
+    return env_args_of(task, images=bool(images), camera_size=image_size, horizon=TASK_HORIZONS[task])
 
 
 def check_offscreen_rendering() -> None:
     """Raise ``RuntimeError`` naming what to install when robosuite cannot render offscreen.
 
-    Renders one 8x8 frame of a one-geom model through robosuite's own offscreen context, with
-    the backend robosuite chose when it was imported (``$MUJOCO_GL``; robosuite sets ``egl`` on
-    Linux when it is unset). ``mujoco.Renderer`` is no probe: it reads ``$MUJOCO_GL`` when
-    ``mujoco`` is imported, before robosuite sets it, and falls back to GLFW, which needs a display.
+    The probe is :func:`torchrl_cdp.envs.robosuite.offscreen_rendering_problem` (a test render
+    through robosuite's own offscreen context, in a subprocess so that a broken GL library cannot
+    abort this process; cached).
 
     Examples:
         >>> try:
@@ -184,23 +164,12 @@ def check_offscreen_rendering() -> None:
         ... except RuntimeError as error:
         ...     assert "MUJOCO_GL" in str(error)
     """
-    from robosuite.utils import binding_utils
+    from torchrl_cdp.envs import robosuite as robosuite_env
 
-    backend = binding_utils._MUJOCO_GL or "<unset>"
-    try:
-        sim = binding_utils.MjSim.from_xml_string(
-            "<mujoco><worldbody><light pos='0 0 2'/><camera name='probe' pos='0 0 1'/>"
-            "<geom type='sphere' size='0.1'/></worldbody></mujoco>"
-        )
-        binding_utils.MjRenderContextOffscreen(sim, device_id=-1)
-        frame = sim.render(width=8, height=8, camera_name="probe")
-    except Exception as error:  # the backends fail with ImportError, AttributeError, EGLError, ...
-        raise RuntimeError(
-            f"offscreen rendering is unavailable (MUJOCO_GL={backend}: {type(error).__name__}: {error}); "
-            f"images need an OpenGL backend: {_INSTALL_HINT}"
-        ) from error
-    if np.shape(frame) != (8, 8, 3):
-        raise RuntimeError(f"offscreen rendering returned a frame of shape {np.shape(frame)}, expected (8, 8, 3)")
+    problem = robosuite_env.offscreen_rendering_problem()
+    if problem is not None:
+        raise RuntimeError(f"offscreen rendering is unavailable ({problem}); images need an OpenGL backend: "
+                           f"{_INSTALL_HINT}")
 
 
 def make_robosuite_env(env_args: Mapping[str, Any] | str, *, seed: int | None = None):
