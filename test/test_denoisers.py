@@ -121,5 +121,5 @@ def test_make_denoiser():
     net = make_denoiser("residual_mlp", 2, 3, hidden_dim=16, num_layers=2)
     assert isinstance(net, ResidualMLPDenoiser) and len(net.layers) == 1
     assert isinstance(make_denoiser("dql_mlp", 2), DQLMLPDenoiser)
-    with pytest.raises(ValueError, match="unknown denoiser 'unet'.*dql_mlp.*residual_mlp"):
-        make_denoiser("unet", 2)
+    with pytest.raises(ValueError, match="unknown denoiser 'transformer'.*dql_mlp.*residual_mlp"):
+        make_denoiser("transformer", 2)

@@ -179,7 +179,7 @@ def test_bad_shapes_and_arguments():
 
 
 def test_registry_and_make_denoiser():
-    assert SEQUENCE_DENOISERS == {"dit": DiT1dDenoiser} and "dit" not in DENOISERS
+    assert SEQUENCE_DENOISERS["dit"] is DiT1dDenoiser and "dit" not in DENOISERS
     net = make_denoiser("dit", D, 10, action_shape=(HORIZON, ACT), **SMALL)
     assert (net.horizon, net.action_dim, net.input_dim, net.cond_dim) == (HORIZON, ACT, D, 10)
     by_kwarg = make_denoiser("dit", D, 10, horizon=HORIZON, **SMALL)
@@ -194,8 +194,8 @@ def test_registry_and_make_denoiser():
         make_denoiser("dit", D, 10, action_shape=(HORIZON, 6))
     with pytest.raises(ValueError, match=r"action_dim \(112\) to be horizon \(5\)"):
         make_denoiser("dit", D, 10, horizon=5)
-    with pytest.raises(ValueError, match="unknown denoiser 'unet'.*dit"):
-        make_denoiser("unet", D)
+    with pytest.raises(ValueError, match="unknown denoiser 'transformer'.*dit"):
+        make_denoiser("transformer", D)
 
 
 # --- actor and DBCLoss on chunks with image observations -------------------------------------------------

@@ -337,7 +337,7 @@ def test_image_observations_need_an_image_dataset(tmp_path, robomimic_root):
     (["replay_buffer.action_steps=9"], "action_steps=9 exceeds the predicted chunk replay_buffer.horizon=8"),
     (["obs=pixels"], "obs must be 'lowdim' or 'image', got 'pixels'"),
     (["env.name=stack"], "env.name must be one of \\['can', 'lift', 'square', 'transport'\\] or null"),
-    (["network.denoiser=unet", "logger.eval_episodes=0"], "unknown denoiser 'unet'"),
+    (["network.denoiser=transformer", "logger.eval_episodes=0"], "unknown denoiser 'transformer'"),
     (["loss.contraction_type=spectral", "logger.eval_episodes=0"], "unknown contraction_type 'spectral'; expected"),
 ])
 def test_bad_settings_are_clear_errors(tmp_path, robomimic_root, overrides, match):

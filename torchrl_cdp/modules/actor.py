@@ -97,8 +97,9 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             (e.g. uint8 images), and its ``out_features`` sets the default denoiser's condition
             size. It runs once per :meth:`sample` call, not per solver step; its gradients flow
             from the losses. Call ``actor.eval()`` before acting if it augments in training mode.
-        denoiser_type / denoiser_kwargs: the default backbone (``"dql_mlp"``, ``"residual_mlp"``, or
-            ``"dit"``: a transformer over the chunk ``action_dim = (horizon, per-step size)``).
+        denoiser_type / denoiser_kwargs: the default backbone (``"dql_mlp"``, ``"residual_mlp"``,
+            ``"dit"``: a transformer over the chunk ``action_dim = (horizon, per-step size)``, or ``"unet"``:
+            Diffusion Policy's temporal UNet with FiLM over the same chunk).
     """
 
     def __init__(self, action_dim: int | Sequence[int], obs_dim: int | Sequence[int] | None = None,

@@ -8,6 +8,7 @@ from .denoisers import (
     make_denoiser,
 )
 from .dit import DIT_PRESETS, DiT1dDenoiser, DiTBlock
+from .unet1d import UNET_PRESETS, ConditionalResidualBlock1d, ConditionalUnet1d, Conv1dBlock
 from .encoders import (
     ROBOMIMIC_IMAGE_KEYS,
     ImageEncoder,
@@ -21,6 +22,7 @@ from .encoders import (
 
 __all__ = [
     "Mish", "mish", "DENOISERS", "SEQUENCE_DENOISERS", "DQLMLPDenoiser", "ResidualMLPDenoiser", "SinusoidalTimeEmbedding",
-    "make_denoiser", "DIT_PRESETS", "DiT1dDenoiser", "DiTBlock", "ROBOMIMIC_IMAGE_KEYS", "ImageEncoder",
+    "make_denoiser", "DIT_PRESETS", "DiT1dDenoiser", "DiTBlock", "UNET_PRESETS", "ConditionalUnet1d",
+    "ConditionalResidualBlock1d", "Conv1dBlock", "ROBOMIMIC_IMAGE_KEYS", "ImageEncoder",
     "MLPEncoder", "ObservationEncoder", "ResNet18Encoder", "SpatialSoftmax", "center_crop", "random_crop",
 ]

@@ -8,8 +8,9 @@ They return a ``[B, action_dim]`` tensor; whether it is read as the noise or the
 the actor's ``prediction`` setting, not the backbone's.
 
 :data:`DENOISERS` holds the MLPs, which see the action flattened; :data:`SEQUENCE_DENOISERS` the
-backbones that read an action chunk as a sequence (``"dit"``, :class:`~torchrl_cdp.nn.DiT1dDenoiser`)
-and so need its shape. :func:`make_denoiser` builds either by name.
+backbones that read an action chunk as a sequence (``"dit"``, :class:`~torchrl_cdp.nn.DiT1dDenoiser`;
+``"unet"``, :class:`~torchrl_cdp.nn.ConditionalUnet1d`) and so need its shape. :func:`make_denoiser`
+builds either by name.
 
 Example:
     >>> import torch
@@ -20,6 +21,7 @@ Example:
 """
 from __future__ import annotations
 
+import inspect
 import math
 
 import torch
@@ -117,16 +119,25 @@ class ResidualMLPDenoiser(nn.Module):
 
 DENOISERS = {"dql_mlp": DQLMLPDenoiser, "residual_mlp": ResidualMLPDenoiser}
 
-from .dit import DiT1dDenoiser  # noqa: E402  (dit.py builds on the time embedding above)
+from .dit import DiT1dDenoiser  # noqa: E402  (dit.py and unet1d.py build on the time embedding above)
+from .unet1d import ConditionalUnet1d  # noqa: E402
 
-#: backbones that read the action as ``horizon`` tokens of ``action_dim``: built from the action's shape
-SEQUENCE_DENOISERS = {"dit": DiT1dDenoiser}
+#: backbones that read the action as ``horizon`` steps of ``action_dim``: built from the action's shape
+SEQUENCE_DENOISERS = {"dit": DiT1dDenoiser, "unet": ConditionalUnet1d}
+
+
+def _check_kwargs(name: str, cls: type, kwargs: dict) -> None:
+    """Name the backbone's options when ``kwargs`` (``denoiser_kwargs``) holds one it does not take."""
+    options = [p for p in inspect.signature(cls).parameters if p not in ("action_dim", "cond_dim")]
+    unknown = sorted(set(kwargs) - set(options))
+    if unknown:
+        raise TypeError(f"denoiser {name!r} got unknown keyword arguments {unknown}; its options are {options}")
 
 
 def make_denoiser(name: str, action_dim: int, cond_dim: int = 0, *, action_shape=None, **kwargs) -> nn.Module:
-    """Backbone by name: ``"dql_mlp"`` (offline RL default), ``"residual_mlp"`` (DBC) or ``"dit"``.
+    """Backbone by name: ``"dql_mlp"`` (offline RL default), ``"residual_mlp"`` (DBC), ``"dit"`` or ``"unet"``.
 
-    ``action_dim`` is the flattened action size. ``"dit"`` also needs the chunk layout: from
+    ``action_dim`` is the flattened action size. ``"dit"`` and ``"unet"`` also need the chunk layout: from
     ``action_shape`` (``(horizon, action_dim)``; the actor passes its own, and a 1-D shape is a chunk
     of one), or ``horizon=`` in ``kwargs``. The MLPs ignore ``action_shape``.
 
@@ -135,11 +146,15 @@ def make_denoiser(name: str, action_dim: int, cond_dim: int = 0, *, action_shape
         >>> net = make_denoiser("dit", 16 * 7, 10, action_shape=(16, 7), d_model=64, num_layers=2, num_heads=4)
         >>> net.horizon, net.action_dim, net.input_dim
         (16, 7, 112)
+        >>> make_denoiser("unet", 16 * 7, 10, action_shape=(16, 7), down_dims=(32, 64), step_embed_dim=32).horizon
+        16
     """
     if name in DENOISERS:
+        _check_kwargs(name, DENOISERS[name], kwargs)
         return DENOISERS[name](action_dim=action_dim, cond_dim=cond_dim, **kwargs)
     if name not in SEQUENCE_DENOISERS:
         raise ValueError(f"unknown denoiser {name!r}; expected one of {sorted(DENOISERS) + sorted(SEQUENCE_DENOISERS)}")
+    _check_kwargs(name, SEQUENCE_DENOISERS[name], kwargs)
     horizon = kwargs.pop("horizon", None)
     if action_shape is not None:
         shape = tuple(int(d) for d in action_shape)
