@@ -239,6 +239,11 @@ def test_cameras_only_and_lowdim_only():
     assert cams(td.exclude("observation")).shape == (4, STEPS * 128)
     low = ObservationEncoder(LOWDIM, image_keys=(), obs_steps=STEPS)
     torch.testing.assert_close(low(td), td["observation"].reshape(4, -1))
+    # an actor with a one-key encoder that reads a TensorDict hands it the TensorDict, not the tensor
+    actor = ContractiveDiffusionActor(2, observation_encoder=low, denoiser_type="residual_mlp",
+                                      denoiser_kwargs={"hidden_dim": 16, "num_layers": 1})
+    assert actor.in_keys == ["observation"]
+    assert actor(td.select("observation"))["action"].shape == (4, 2)
 
 
 def test_observation_encoder_bad_input():

@@ -328,9 +328,10 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
 
     def read_observation(self, tensordict: TensorDictBase) -> torch.Tensor | TensorDictBase | None:
         """What :meth:`sample` conditions on: the ``in_keys[0]`` entry, or ``tensordict.select(*in_keys)``
-        when the actor reads several keys; ``None`` for an unconditional actor without the key.
-        A missing key raises a KeyError that lists the keys present."""
-        if len(self.in_keys) > 1:
+        when the actor reads several keys or the keys of its encoder (an encoder with ``in_keys``, such
+        as :class:`~torchrl_cdp.nn.ObservationEncoder`, reads a TensorDict, even of one key); ``None`` for an
+        unconditional actor without the key. A missing key raises a KeyError that lists the keys present."""
+        if len(self.in_keys) > 1 or list(getattr(self.observation_encoder, "in_keys", ())) == self.in_keys:
             missing = [key for key in self.in_keys if key not in tensordict.keys(True)]
             if missing:
                 raise KeyError(f"ContractiveDiffusionActor expected keys {self.in_keys} in the input tensordict, "
