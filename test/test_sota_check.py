@@ -173,29 +173,39 @@ def test_imitation_task_scripts_run_the_papers_settings():
         proc = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=60,
                               env={**os.environ, "DRY_RUN": "1", "ROBOMIMIC_DIR": "/data/rm", "OUT": "/tmp/out"})
         assert proc.returncode == 0, proc.stderr
-        assert proc.stdout.split()[1].endswith("examples/imitation/dbc_cdp.py")
-        args = dict(arg.split("=", 1) for arg in proc.stdout.split() if "=" in arg)
-        dbc, cdp = args["loss.contraction_coef"].split(",")
-        assert float(dbc) == 0 and float(cdp) == TABLE2_GAMMA[entry]
-        assert args["seed"] == "0,1,2" and args["resume"] == "true" and args["hydra.sweep.dir"] == f"/tmp/out/{entry}"
-        assert args["optim.gradient_steps"] == "200000" and args["logger.eval_iter"] == "20000"
-        assert args["dataset"] == f"/data/rm/{task}/ph/{'low_dim' if obs == 'lowdim' else 'image'}_v15.hdf5"
-        assert args["obs"] == obs and args["loss.contraction_type"] == "frobenius_x0"
-        assert args["loss.contraction_time_fraction"] == "1.0" and args["loss.contraction_batch_size"] == "null"
-        assert (args["replay_buffer.batch_size"], args["loss.ema_decay"], args["replay_buffer.obs_steps"]) == (
-            "512", "0.995", "2")
-        assert (args["network.num_steps"], args["network.num_extra_steps"], args["logger.eval_episodes"]) == (
-            "15", "8", "50")
-        if denoiser == "mlp":  # DBC: residual MLP 512 wide, one action per call
-            assert (args["network.denoiser"], args["network.hidden_dim"], args["optim.lr"]) == ("residual_mlp", "512",
-                                                                                             "1e-3")
-            assert (args["replay_buffer.horizon"], args["replay_buffer.action_steps"]) == ("1", "1")
-        else:  # DiT 384 x 6 x 12 over 16-step chunks, 8 executed
-            assert (args["network.denoiser"], args["network.dit.d_model"], args["network.dit.num_layers"],
-                    args["network.dit.num_heads"]) == ("dit", "384", "6", "12")
-            assert (args["replay_buffer.horizon"], args["replay_buffer.action_steps"]) == ("16", "8")
-        if obs == "image":
-            assert args["network.image_width"] == "1.0" and args["network.crop_size"] == "76"
+        # one multirun per row: DBC and CDP with the entry's denoiser (ALGOS unset), each in its own folder
+        lines = proc.stdout.splitlines()
+        rows = ("dbc", "cdp") if denoiser == "mlp" else ("dbc_dit", "cdp_dit")
+        assert len(lines) == 2
+        for algo, line in zip(rows, lines):
+            assert line.split()[1].endswith("examples/imitation/dbc_cdp.py")
+            args = dict(arg.split("=", 1) for arg in line.split() if "=" in arg)
+            assert args["algo"] == algo and args["hydra.sweep.dir"] == f"/tmp/out/{entry}/{algo}"
+            if algo.startswith("cdp"):
+                assert float(args["loss.contraction_coef"]) == TABLE2_GAMMA[entry]
+                assert args["loss.contraction_type"] == "frobenius_x0"
+                assert args["loss.contraction_time_fraction"] == "1.0"
+                assert args["loss.contraction_batch_size"] == "null"
+            else:  # the algo file's gamma 0
+                assert "loss.contraction_coef" not in args
+            assert args["seed"] == "0,1,2" and args["resume"] == "true"
+            assert args["optim.gradient_steps"] == "200000" and args["logger.eval_iter"] == "20000"
+            assert args["dataset"] == f"/data/rm/{task}/ph/{'low_dim' if obs == 'lowdim' else 'image'}_v15.hdf5"
+            assert args["obs"] == obs
+            assert (args["replay_buffer.batch_size"], args["loss.ema_decay"], args["replay_buffer.obs_steps"]) == (
+                "512", "0.995", "2")
+            assert (args["network.num_steps"], args["network.num_extra_steps"], args["logger.eval_episodes"]) == (
+                "15", "8", "50")
+            if denoiser == "mlp":  # DBC: residual MLP 512 wide, one action per call
+                assert (args["network.denoiser"], args["network.hidden_dim"], args["optim.lr"]) == (
+                    "residual_mlp", "512", "1e-3")
+                assert (args["replay_buffer.horizon"], args["replay_buffer.action_steps"]) == ("1", "1")
+            else:  # DiT 384 x 6 x 12 over 16-step chunks, 8 executed
+                assert (args["network.denoiser"], args["network.dit.d_model"], args["network.dit.num_layers"],
+                        args["network.dit.num_heads"]) == ("dit", "384", "6", "12")
+                assert (args["replay_buffer.horizon"], args["replay_buffer.action_steps"]) == ("16", "8")
+            if obs == "image":
+                assert args["network.image_width"] == "1.0" and args["network.crop_size"] == "76"
 
 
 def test_run_all_selects_task_families_and_reports_unknown_tasks():
@@ -203,7 +213,7 @@ def test_run_all_selects_task_families_and_reports_unknown_tasks():
     proc = subprocess.run(["bash", str(SOTA / "run_all.sh"), "imitation", "hopper_medium"], capture_output=True,
                           text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.count("examples/imitation/dbc_cdp.py") == 10
+    assert proc.stdout.count("examples/imitation/dbc_cdp.py") == 20  # 10 entries x (DBC, CDP), one multirun each
     assert proc.stdout.count("examples/offline_rl/edp_cdp.py") == 1
     assert "11 task(s), 0 failed" in proc.stdout
     proc = subprocess.run(["bash", str(SOTA / "run_all.sh"), "lift_lowdim_unet"], capture_output=True, text=True,

@@ -1,4 +1,5 @@
-# DBC / CDP for imitation learning: `python examples/imitation/dbc_cdp.py [key=value ...]`.
+# DBC / CDP and the imitation baselines of the paper's Table 2:
+#   python examples/imitation/dbc_cdp.py [algo=NAME] [key=value ...]
 #
 # The defaults are a quick demo sized for 2 CPU cores: CDP (DBC + the contraction term at every diffusion
 # time) on locally generated scripted Lift demos (made on first use), a residual-MLP denoiser over a short
@@ -7,6 +8,14 @@
 # from the paper's settings for that reason (DBC: METHOD.md section 5; DP / DBC-DiT: horizon 16, obs 2,
 # 8 executed); sota-check/run_dbc_cdp_<task>_<obs>_<denoiser>.sh runs the paper's settings on Robomimic's
 # datasets. Under torchrun the same script trains data-parallel (README.md beside this file).
+#
+# algo=NAME picks the row (algo/NAME.yaml, applied over this file; command-line overrides beat both):
+# cdp (default: DBC residual MLP + contraction), dbc (the same, gamma 0), dbc_dit / cdp_dit (DiT over 16-step
+# chunks, gamma 0 / 0.01), dp_unet / dp_dit (Diffusion Policy, Chi et al. 2023: UNet or DiT, DDPM), cdp_unet
+# (dp_unet + contraction), bc_gmm (robomimic's BC with a 5-mode Gaussian-mixture head); table: README.md.
+defaults:
+  - _self_
+  - algo: cdp
 
 dataset: scripted/lift    # scripted/{lift,can}: scripted demos generated on first use (replay_buffer.scripted_*);
                           # or the path of a robomimic HDF5 file, e.g. $ROBOMIMIC_DIR/lift/ph/low_dim_v15.hdf5
@@ -48,26 +57,40 @@ network:
   device: null            # null: cuda:<local rank> when available, else cpu
   num_threads: 1          # torch intra-op CPU threads per process; null: torch's default (2 threads on the shared
                           # 2-core machine were much slower than 1 for the offline example's small networks)
-  denoiser: residual_mlp  # residual_mlp (DBC's "PearceMlp"), dit (DiT-1d over the chunk, adaLN-Zero) or dql_mlp
+  denoiser: residual_mlp  # residual_mlp (DBC's "PearceMlp"), dit (DiT-1d over the chunk, adaLN-Zero), unet (Diffusion
+                          # Policy's 1-D temporal UNet with FiLM) or dql_mlp
   hidden_dim: 256         # DBC: 512; width of residual_mlp / dql_mlp
   num_layers: 3           # layers of residual_mlp / dql_mlp
   dit:                    # DiT: d_model 384, num_layers 6, num_heads 12 (torchrl_cdp.nn.DIT_PRESETS["paper"])
     d_model: 64
     num_layers: 2
     num_heads: 4
+  unet:                   # Diffusion Policy: down_dims 256/512/1024, step_embed_dim 256 (torchrl_cdp.nn.UNET_PRESETS["paper"]);
+    down_dims: [32, 64, 128]  # the horizon must be a multiple of 2 ** (levels - 1)
+    kernel_size: 5
+    n_groups: 8
+    step_embed_dim: 32
   image_width: 0.25       # obs=image: channel multiplier of each camera's ResNet-18 (the paper: 1.0, 11M parameters)
   image_features: 64      # obs=image: features per camera (spatial-softmax keypoints -> linear)
   crop_size: 76           # obs=image: random crop in training, centre crop at evaluation (84-pixel images)
   prediction: epsilon     # the denoiser predicts the noise (DBC) or the clean action ("sample")
   schedule: linear        # VP schedule: linear or cosine
   solver: dpmsolver++_2m  # dpmsolver++_2m (the paper), ddim, ddpm or euler; continuous time, so the 50 training
-                          # diffusion steps of DBC / CleanDiffuser have no counterpart here
-  num_steps: 15           # solver steps (the paper: 15)
+                          # diffusion steps of DBC / CleanDiffuser have no counterpart here (DP rows: ddpm)
+  num_steps: 15           # solver steps (the paper: 15; DP rows: 100)
+  time_spacing: logsnr    # solver time grid: logsnr (uniform in log-SNR, DPM-Solver's) or uniform in t (DP rows: DDPM's)
   num_extra_steps: 8      # DBC's Diffusion-X: extra denoising steps at the smallest noise level (DBC: 8; 0: off)
   sampling_temperature: 1.0  # scale of the initial noise at evaluation
 
+gmm:                      # algo=bc_gmm: robomimic's BC-GMM head (torchrl_cdp.modules.gmm.make_gmm_actor)
+  num_modes: 5            # mixture components (robomimic: 5)
+  hidden_dim: 256         # MLP width (robomimic: 1024)
+  num_layers: 2           # MLP layers (robomimic: 2)
+  min_std: 1.0e-4         # floor of the softplus standard deviations (robomimic: 1e-4)
+  low_noise_eval: true    # acting: each mode's std shrunk to a tiny value, so a mode's mean is played (robomimic)
+
 loss:
-  contraction_coef: 0.01  # gamma; 0 gives plain DBC. The paper's Table 5: low-dim lift/can/square/transport
+  contraction_coef: 0.01  # gamma; 0 gives plain DBC (algo=dbc). The paper's Table 5: low-dim lift/can/square/transport
                           # 0.01/0.1/1.0/0.1, image lift/can 0.01/0.001
   contraction_type: step_map  # one of torchrl_cdp.contraction.CONTRACTION_TYPES; step_map is a hinge, 0 while every
                               # solver step contracts by more than beta; the authors' code: frobenius_x0
@@ -84,13 +107,14 @@ logger:
   backend: csv            # csv (run folder/logs), tensorboard, wandb, or "" for none
   project_name: torchrl_cdp
   group_name: null
-  exp_name: null          # null: cdp_<dataset>_<obs>_<denoiser>_seed<seed> (dbc_... when contraction_coef is 0)
+  exp_name: null          # null: <algo>_<dataset>_<obs>_seed<seed>
   mode: online            # wandb mode: online, offline or disabled
   log_interval: 100       # training metrics: means over this many steps (and over the processes)
   eval_iter: 1250         # evaluate every this many steps, and at the end; the paper: every 20k
   eval_episodes: 10       # episodes per evaluation, split over the processes (the paper: 50); 0: no evaluation
   eval_envs: 5            # episodes run side by side per process (one batch through the policy)
-  diagnostic_states: 16   # dataset windows whose sampler sensitivity |d a0 / d a1| is measured per evaluation; 0: off
+  diagnostic_states: 16   # dataset windows whose sampler sensitivity |d a0 / d a1| is measured per evaluation
+                          # (diffusion algos; bc_gmm has no sampler); 0: off
   checkpoint_interval: 1250  # also at the end
   keep_checkpoints: 2
   progress_bar: true

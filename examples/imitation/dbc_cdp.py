@@ -1,14 +1,18 @@
-"""DBC and CDP (DBC with the contraction loss, Abyaneh et al., ICLR 2026) for imitation on Robomimic, on TorchRL.
+"""DBC and CDP (DBC with the contraction loss, Abyaneh et al., ICLR 2026) for imitation on Robomimic, on TorchRL,
+and the other imitation rows of the paper's Table 2 (Diffusion Policy with a UNet or a DiT, DBC-DiT, BC-GMM).
 
 Reads top to bottom: processes (one, or a torchrun job) -> dataset (scripted demos made on first use, or a
 robomimic HDF5 file) -> replay buffer of observation-history / action-chunk windows -> evaluation envs built
-from the dataset's env_args -> diffusion actor (residual MLP or DiT-1d; one ResNet-18 per camera with
-``obs=image``) -> ``DBCLoss`` with the contraction term -> optimiser, schedule, EMA -> logger and checkpoints
--> training loop with periodic evaluation (EMA actor, action chunks executed with a receding horizon, success
-rate) -> plot and summary. Config: ``config.yaml`` beside it.
+from the dataset's env_args -> the row's actor and loss (``algo=NAME``, :func:`make_actor_and_loss`: a
+diffusion actor with a residual-MLP, DiT-1d or UNet denoiser and ``DBCLoss`` with the contraction term, or a
+Gaussian-mixture actor and TorchRL's ``BCLoss``; one ResNet-18 per camera with ``obs=image``) -> optimiser,
+schedule, EMA -> logger and checkpoints -> training loop with periodic evaluation (EMA actor, action chunks
+executed with a receding horizon, success rate) -> plot and summary. Config: ``config.yaml`` beside it, the
+rows in ``algo/``.
 
     python examples/imitation/dbc_cdp.py                               # CDP on scripted Lift demos, CPU, no network
-    python examples/imitation/dbc_cdp.py loss.contraction_coef=0       # plain DBC
+    python examples/imitation/dbc_cdp.py algo=dbc                      # plain DBC (gamma 0)
+    python examples/imitation/dbc_cdp.py algo=dp_unet                  # Diffusion Policy (UNet); also dp_dit, bc_gmm, ...
     python examples/imitation/dbc_cdp.py dataset=$ROBOMIMIC_DIR/can/ph/low_dim_v15.hdf5 loss.contraction_coef=0.1
     python examples/imitation/dbc_cdp.py dataset=$ROBOMIMIC_DIR/lift/ph/image_v15.hdf5 obs=image network.denoiser=dit
     torchrun --standalone --nproc_per_node 2 examples/imitation/dbc_cdp.py hydra.run.dir=runs/ddp  # data-parallel
@@ -30,6 +34,7 @@ import random
 import re
 import shutil
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +52,7 @@ from tensordict import TensorDict  # noqa: E402
 from torch import nn  # noqa: E402
 from torch.nn.parallel import DistributedDataParallel  # noqa: E402
 from torch.optim.lr_scheduler import LambdaLR  # noqa: E402
+from torchrl.objectives import BCLoss  # noqa: E402
 from torchrl.record.loggers import get_logger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
@@ -69,6 +75,7 @@ from torchrl_cdp.data import (  # noqa: E402
 )
 from torchrl_cdp.data.scripted_demos import ROBOMIMIC_TASKS as SCRIPTED_TASKS  # noqa: E402
 from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset, robomimic_datasets_root  # noqa: E402
+from torchrl_cdp.modules.gmm import make_gmm_actor  # noqa: E402
 from torchrl_cdp.envs.robosuite import (  # noqa: E402
     ROBOMIMIC_TASKS,
     evaluate_chunked_policy,
@@ -83,6 +90,11 @@ from torchrl_cdp.training import config_value as _get  # noqa: E402
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
 RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "network.device", "network.num_threads",
                   "env.serial", "replay_buffer.root", "replay_buffer.scratch_dir")
+# the rows selected with algo=NAME (algo/NAME.yaml); the paper's Table 2 column of each: README.md beside this file
+DIFFUSION_ALGOS = ("cdp", "dbc", "dbc_dit", "cdp_dit", "dp_dit", "dp_unet", "cdp_unet")  # DBCLoss
+LIKELIHOOD_ALGOS = ("bc_gmm",)  # BCLoss on a Gaussian mixture: no sampler, nothing to contract
+ALGOS = DIFFUSION_ALGOS + LIKELIHOOD_ALGOS
+BASELINE_OF = {"cdp": "dbc", "cdp_dit": "dbc_dit", "cdp_unet": "dp_unet"}  # each CDP row is its baseline + gamma
 # metrics without meaning when contraction_coef is 0 (the loss returns NaN for them)
 CONTRACTION_ONLY = ("lambda_max", "contraction_violation")
 DOWNLOAD_HINT = (
@@ -230,6 +242,79 @@ def load_dataset(cfg: DictConfig, path: Path, action_normalizer: ActionNormalize
     return dataset
 
 
+# --- the rows: actor and loss per algo --------------------------------------------------------------------
+
+def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim: int,
+                        observation_encoder: nn.Module | None = None,
+                        device: torch.device | str = "cpu") -> tuple[nn.Module, nn.Module]:
+    """``(actor, loss_module)`` of the row ``cfg.algo.name``, on ``device``.
+
+    Every diffusion row (:data:`DIFFUSION_ALGOS`) is a :class:`ContractiveDiffusionActor` with the
+    ``network.denoiser`` backbone (``residual_mlp``, ``dit`` or ``unet``, sized by ``network.*``) trained
+    by ``DBCLoss`` (gamma = ``loss.contraction_coef``); the rows differ in the settings their
+    ``algo/NAME.yaml`` sets. ``bc_gmm`` is robomimic's Gaussian-mixture policy (``gmm.*``) trained by
+    TorchRL's ``BCLoss`` (negative log-likelihood). Both read ``"observation"`` ``[B, obs_steps,
+    obs_dim]`` (or ``observation_encoder``'s keys) and write ``"action"`` ``[B, *action_shape]``, with
+    ``action_shape = (horizon, action_dim)`` in the normalised units [-1, 1]. The actor is moved to
+    ``device`` before the loss takes its parameters, so that the two share them (the EMA follows the actor).
+    """
+    rb, net = cfg.replay_buffer, cfg.network
+    obs_shape = None if observation_encoder is not None else (rb.obs_steps, obs_dim)
+    if cfg.algo.name == "bc_gmm":
+        gmm = cfg.gmm
+        actor = make_gmm_actor(action_shape, obs_shape, obs_steps=rb.obs_steps, observation_encoder=observation_encoder,
+                               num_modes=gmm.num_modes, hidden_dim=gmm.hidden_dim, num_layers=gmm.num_layers,
+                               min_std=gmm.min_std, low_noise_eval=gmm.low_noise_eval, action_low=-1.0,
+                               action_high=1.0).to(device)
+        return actor, BCLoss(actor)
+    if net.denoiser == "dit":
+        denoiser_kwargs = dict(net.dit)
+    elif net.denoiser == "unet":
+        denoiser_kwargs = {**net.unet, "down_dims": tuple(net.unet.down_dims)}
+    else:  # the MLPs
+        denoiser_kwargs = {"hidden_dim": net.hidden_dim, "num_layers": net.num_layers}
+    actor = ContractiveDiffusionActor(
+        action_shape, obs_shape, observation_encoder=observation_encoder, action_low=-1.0, action_high=1.0,
+        schedule=net.schedule, prediction=net.prediction, solver=net.solver, num_steps=net.num_steps,
+        time_spacing=net.time_spacing, num_extra_steps=net.num_extra_steps, denoiser_type=net.denoiser,
+        denoiser_kwargs=denoiser_kwargs).to(device)
+    loss_module = DBCLoss(
+        actor, contraction_coef=cfg.loss.contraction_coef, contraction_type=cfg.loss.contraction_type,
+        contraction_threshold=cfg.loss.contraction_threshold,
+        contraction_time_fraction=cfg.loss.contraction_time_fraction,
+        num_power_iterations=cfg.loss.num_power_iterations, contraction_estimator=cfg.loss.contraction_estimator,
+        contraction_batch_size=cfg.loss.contraction_batch_size)
+    return actor, loss_module
+
+
+def loss_terms(cfg: DictConfig) -> tuple[str, ...]:
+    """The entries of the loss module's output summed into the training loss; the first is the one reported."""
+    return ("loss_bc",) if cfg.algo.name in LIKELIHOOD_ALGOS else ("loss_diffusion", "loss_contraction")
+
+
+def legacy_algo_name(config: dict) -> str:
+    """The row of a run made before ``algo=`` existed: ``cdp`` / ``dbc`` by its gamma, ``_dit`` with a DiT."""
+    name = "cdp" if float(_get(config, "loss.contraction_coef") or 0) > 0 else "dbc"
+    return f"{name}_dit" if _get(config, "network.denoiser") == "dit" else name
+
+
+def upgrade_legacy_config(saved: dict, current: dict) -> dict:
+    """A checkpoint's config from before ``algo=`` existed, with the keys added since at the values that
+    reproduce what it ran, so that a resume compares the settings it had: DPM-Solver's log-SNR grid, the
+    unused UNet / GMM sizes, and the row's name: the current one for a diffusion row (that script trained
+    DBCLoss only, so every real difference shows in the other keys), else :func:`legacy_algo_name`.
+    Configs that have ``algo`` come back as they are."""
+    if "algo" in saved:
+        return saved
+    name = _get(current, "algo.name")
+    name = name if name in DIFFUSION_ALGOS else legacy_algo_name(saved)
+    saved = {**saved, "algo": {"name": name}, "network": {**saved.get("network", {})}}
+    saved["network"].setdefault("time_spacing", "logsnr")
+    saved["network"].setdefault("unet", _get(current, "network.unet"))
+    saved.setdefault("gmm", current.get("gmm"))
+    return saved
+
+
 # --- evaluation -------------------------------------------------------------------------------------------
 
 class EnvUnitsPolicy(nn.Module):
@@ -239,13 +324,12 @@ class EnvUnitsPolicy(nn.Module):
     (uint8) pass as they are; the actor samples a chunk in [-1, 1], mapped back by the ActionNormalizer.
     """
 
-    def __init__(self, actor: ContractiveDiffusionActor, obs_stats: ObservationNormStats,
-                 action_normalizer: ActionNormalizer):
+    def __init__(self, actor: nn.Module, obs_stats: ObservationNormStats, action_normalizer: ActionNormalizer):
         super().__init__()
         self.actor, self.obs_stats, self.action_normalizer = actor, obs_stats, action_normalizer
 
     def forward(self, tensordict):
-        inputs = tensordict.select(*self.actor.in_keys).to(self.actor.action_low.device)
+        inputs = tensordict.select(*self.actor.in_keys).to(self.actor.action_low.device)  # bounds: on the actor
         inputs.set("observation", self.obs_stats.normalize(inputs.get("observation")))
         action = self.actor(inputs).get("action")
         return tensordict.set("action", self.action_normalizer.unnormalize(action).to(tensordict.device))
@@ -261,7 +345,9 @@ def evaluate(policy, env, cfg, step, procs, num_episodes, diagnostic) -> tuple[d
     number of episodes this process ran."""
     rng = get_rng_state()  # evaluation draws must not shift the training stream (exact resume)
     actor = policy.actor
-    actor.temperature = cfg.network.sampling_temperature
+    diffusion = isinstance(actor, ContractiveDiffusionActor)
+    if diffusion:
+        actor.temperature = cfg.network.sampling_temperature
     try:
         result = evaluate_chunked_policy(env, policy, num_episodes=num_episodes, obs_steps=cfg.replay_buffer.obs_steps,
                                          action_steps=cfg.replay_buffer.action_steps,
@@ -279,11 +365,16 @@ def evaluate(policy, env, cfg, step, procs, num_episodes, diagnostic) -> tuple[d
             noise = torch.randn(diagnostic.batch_size[0] * num_noises, actor.action_numel, generator=generator,
                                 device=actor.action_low.device)
             obs = actor.read_observation(diagnostic)
-            sensitivity = sampler_sensitivity(
-                lambda z: actor.sample(obs, noise=z, num_samples=num_noises).reshape(z.shape), noise)
+
+            def sample(z):  # the same noise at every call: DDPM's per-step draws too (the map must be deterministic)
+                steps_noise = torch.Generator(device=z.device).manual_seed(step)
+                return actor.sample(obs, noise=z, num_samples=num_noises, generator=steps_noise).reshape(z.shape)
+
+            sensitivity = sampler_sensitivity(sample, noise)
             metrics["eval/sampler_sensitivity"] = float(sensitivity.median())
     finally:
-        actor.temperature = 1.0
+        if diffusion:
+            actor.temperature = 1.0
         set_rng_state(rng)
     return metrics, result["num_episodes"]
 
@@ -292,7 +383,7 @@ def plot_history(history: dict, path: Path, title: str) -> None:
     """Success rate, losses and contraction metrics over training, one panel each."""
     panels = [
         ("success rate", ["eval/success_rate"]),
-        ("loss_diffusion", ["train/loss_diffusion"]),
+        ("loss_diffusion (loss_bc: BC-GMM's NLL)", ["train/loss_diffusion", "train/loss_bc"]),
         ("loss_contraction", ["train/loss_contraction"]),
         ("lambda_max (training batch)", ["train/lambda_max"]),
         ("sampler sensitivity |da0/da1| (EMA actor)", ["eval/sampler_sensitivity"]),
@@ -344,6 +435,18 @@ def digest(module: nn.Module) -> str:
 
 def check_config(cfg: DictConfig, procs: Processes) -> None:
     """Settings that cannot work, named before any data is read or network built."""
+    algo = _get(cfg, "algo.name")
+    if algo not in ALGOS:
+        raise ValueError(f"algo.name must be one of {list(ALGOS)} (algo=NAME picks examples/imitation/algo/NAME.yaml), "
+                         f"got {algo!r}")
+    if algo in LIKELIHOOD_ALGOS and cfg.loss.contraction_coef != 0:
+        raise ValueError(f"algo={algo} has no diffusion sampler to contract: loss.contraction_coef must be 0, got "
+                         f"{cfg.loss.contraction_coef} (the contraction term belongs to the diffusion rows "
+                         f"{list(DIFFUSION_ALGOS)})")
+    if algo in BASELINE_OF and cfg.loss.contraction_coef == 0:
+        warnings.warn(f"algo={algo} with loss.contraction_coef=0 trains {BASELINE_OF[algo]} but records the run as "
+                      f"{algo}: select algo={BASELINE_OF[algo]} (e.g. a sweep algo={BASELINE_OF[algo]},{algo}) so that "
+                      "tables label it as the baseline", stacklevel=2)
     rb = cfg.replay_buffer
     if cfg.obs not in ("lowdim", "image"):
         raise ValueError(f"obs must be 'lowdim' or 'image', got {cfg.obs!r}")
@@ -383,7 +486,9 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     if cfg.network.num_threads:
         torch.set_num_threads(cfg.network.num_threads)
     check_config(cfg, procs)
-    coef = float(cfg.loss.contraction_coef)
+    algo, coef = cfg.algo.name, float(cfg.loss.contraction_coef)
+    diffusion = algo in DIFFUSION_ALGOS
+    terms = loss_terms(cfg)
     rb_cfg = cfg.replay_buffer
 
     # --- run folder: rank 0's; a resume brings its checkpoint's folder, statistics and history ---
@@ -395,6 +500,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     state = None
     if resume_path is not None:
         state = load_checkpoint(resume_path)
+        state["config"] = upgrade_legacy_config(state["config"], config)
         run_dir = resume_path.parent.parent
         changed = [key for key in config_differences(state["config"], config)
                    if not any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_KEYS)]
@@ -425,7 +531,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     sample_generator = torch.Generator().manual_seed(process_seed(cfg.seed, procs.rank))
     replay_buffer.set_rng(sample_generator)
     diagnostic = None
-    if cfg.logger.diagnostic_states and cfg.logger.eval_episodes:
+    if diffusion and cfg.logger.diagnostic_states and cfg.logger.eval_episodes:  # the sampler's sensitivity
         windows = EpisodeWindowTransform(dataset.data, obs_steps=rb_cfg.obs_steps, horizon=rb_cfg.horizon,
                                          obs_keys=("observation", *dataset.image_keys),
                                          observation_normalizer=obs_stats, device=device)
@@ -450,26 +556,14 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
             raise ValueError(f"the dataset's observation ({', '.join(dataset.obs_keys)}) has {dataset.obs_dim} dims, "
                              f"the evaluation env's {env_dim}: set env.name to the dataset's task")
 
-    # --- actor and loss: the chunk [horizon, action_dim] denoised given the observation history ---
-    chunk = (rb_cfg.horizon, dataset.action_dim)
-    denoiser_kwargs = (dict(cfg.network.dit) if cfg.network.denoiser == "dit" else
-                       {"hidden_dim": cfg.network.hidden_dim, "num_layers": cfg.network.num_layers})
+    # --- actor and loss of the row: the chunk [horizon, action_dim] given the observation history ---
     encoder = None
     if dataset.image_keys:
         encoder = ObservationEncoder(dataset.obs_dim, dataset.image_keys, obs_steps=rb_cfg.obs_steps,
                                      image_size=dataset.image_shape[:2], crop_size=cfg.network.crop_size,
                                      width=cfg.network.image_width, image_features=cfg.network.image_features)
-    actor = ContractiveDiffusionActor(
-        chunk, None if encoder is not None else (rb_cfg.obs_steps, dataset.obs_dim), observation_encoder=encoder,
-        action_low=-1.0, action_high=1.0, schedule=cfg.network.schedule, prediction=cfg.network.prediction,
-        solver=cfg.network.solver, num_steps=cfg.network.num_steps, num_extra_steps=cfg.network.num_extra_steps,
-        denoiser_type=cfg.network.denoiser, denoiser_kwargs=denoiser_kwargs).to(device)
-    loss_module = DBCLoss(
-        actor, contraction_coef=coef, contraction_type=cfg.loss.contraction_type,
-        contraction_threshold=cfg.loss.contraction_threshold,
-        contraction_time_fraction=cfg.loss.contraction_time_fraction,
-        num_power_iterations=cfg.loss.num_power_iterations, contraction_estimator=cfg.loss.contraction_estimator,
-        contraction_batch_size=cfg.loss.contraction_batch_size)
+    actor, loss_module = make_actor_and_loss(cfg, (rb_cfg.horizon, dataset.action_dim), dataset.obs_dim, encoder,
+                                             device)
     ema = EMA(actor, decay=cfg.loss.ema_decay, update_after_step=cfg.loss.ema_start, update_every=cfg.loss.ema_every)
     ema.module.eval()  # no random crops when acting
     policy = EnvUnitsPolicy(ema.module, obs_stats, action_normalizer)
@@ -488,8 +582,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
 
     # --- logger, history, restored state ---
     exp_name = state["exp_name"] if state is not None else (
-        cfg.logger.exp_name or
-        f"{'cdp' if coef > 0 else 'dbc'}_{_slug(cfg.dataset)}_{cfg.obs}_{cfg.network.denoiser}_seed{cfg.seed}")
+        cfg.logger.exp_name or f"{algo}_{_slug(cfg.dataset)}_{cfg.obs}_seed{cfg.seed}")
     step, history = 0, {}
     if state is not None:
         load_state_into(state, loss=loss_module, ema=ema, optimizer=optimizer, scheduler=scheduler)
@@ -547,7 +640,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     while step < total_steps:
         tic = time.perf_counter()
         loss_td = train_module(replay_buffer.sample())
-        (loss_td["loss_diffusion"] + loss_td["loss_contraction"]).backward()
+        sum(loss_td[name] for name in terms).backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         scheduler.step()
@@ -562,11 +655,11 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
 
         if step % cfg.logger.log_interval == 0 or step == total_steps:
             names = sorted(k for k in sums.keys() if not (coef == 0 and k in CONTRACTION_ONLY))
-            local_loss = float(sums["loss_diffusion"]) / count
+            local_loss = float(sums[terms[0]]) / count
             means = procs.sum(torch.stack([sums[k] for k in names]).double().cpu()) / (count * procs.world_size)
             log({**{f"train/{k}": float(v) for k, v in zip(names, means)}, "train/lr": scheduler.get_last_lr()[0],
                  "train/steps_per_s": count / train_time})
-            postfix["loss"] = f"{float(means[names.index('loss_diffusion')]):.3g}"
+            postfix["loss"] = f"{float(means[names.index(terms[0])]):.3g}"
             progress.set_postfix(postfix)
             session_train_time += train_time
             sums, count, train_time = None, 0, 0.0
@@ -593,17 +686,18 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
                   "params_sha256": digest(actor), "ema_sha256": digest(ema.module),
                   "eval_episodes_share": shares[procs.rank], "eval_episodes_run": episodes_run,
                   # the last logged interval: this process's own batches, and the mean over the processes
-                  "local_loss_diffusion": local_loss,
-                  "mean_loss_diffusion": history.get("train/loss_diffusion", [(0, None)])[-1][1]}
+                  f"local_{terms[0]}": local_loss,
+                  f"mean_{terms[0]}": history.get(f"train/{terms[0]}", [(0, None)])[-1][1]}
         (run_dir / "ranks" / f"rank{procs.rank}.json").write_text(json.dumps(record, indent=2) + "\n")
     final = {name: rows[-1][1] for name, rows in history.items() if name.startswith("eval/") and rows}
     if procs.main:
         if not (run_dir / "training_curves.png").exists():  # resumed at the last step, or no evaluation
             plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({path.name})")
         summary = {
-            "dataset": str(cfg.dataset), "dataset_file": str(path),
+            "algo": algo, "dataset": str(cfg.dataset), "dataset_file": str(path),
             "env_name": (dataset.env_args or {}).get("env_name"),
-            "obs": cfg.obs, "denoiser": cfg.network.denoiser, "contraction_coef": coef, "seed": cfg.seed,
+            "obs": cfg.obs, "denoiser": cfg.network.denoiser if diffusion else None, "contraction_coef": coef,
+            "seed": cfg.seed,
             "world_size": procs.world_size, "num_demos": len(dataset.demos), "num_samples": len(dataset),
             "gradient_steps": step, "steps_this_session": steps_this_session, "wall_time_s": wall_time,
             "train_steps_per_s": steps_this_session / session_train_time if session_train_time else None,

@@ -1,0 +1,13 @@
+# @package _global_
+# DBC-DiT (paper Table 2): DBC (epsilon prediction, DPM-Solver++(2M), Diffusion-X) with the DiT-1d denoiser over
+# 16-step action chunks, 8 executed, observation history 2; gamma 0. Size: network.dit (paper: 384 x 6 x 12).
+algo:
+  name: dbc_dit
+network:
+  denoiser: dit
+replay_buffer:
+  obs_steps: 2
+  horizon: 16
+  action_steps: 8
+loss:
+  contraction_coef: 0.0

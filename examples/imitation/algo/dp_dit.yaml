@@ -1,0 +1,11 @@
+# @package _global_
+# DP-DiT (paper Table 2): Diffusion Policy's settings (dp_unet: 16-step chunks, 8 executed, observation history 2,
+# epsilon prediction, cosine schedule, 100 DDPM steps, no Diffusion-X) with the DiT-1d denoiser (network.dit;
+# paper: 384 x 6 x 12) in place of the UNet; gamma 0.
+defaults:
+  - dp_unet
+  - _self_
+algo:
+  name: dp_dit
+network:
+  denoiser: dit
