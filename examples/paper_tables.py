@@ -86,6 +86,8 @@ def algo_name(config: dict, mode: str) -> str:
     'iql'
     >>> algo_name({"loss.contraction_coef": 0.1}, "offline"), algo_name({"loss.contraction_coef": 0}, "offline")
     ('cdp', 'edp')
+    >>> algo_name({"algo.name": "cdp", "loss.contraction_coef": 0.0}, "offline")  # the default algo with gamma 0
+    'edp'
     >>> algo_name({"loss.contraction_coef": 0.0, "network.denoiser": "dit"}, "imitation")
     'dbc_dit'
     >>> algo_name({"loss.contraction_coef": 0.01, "network.denoiser": "residual_mlp"}, "imitation")
@@ -94,9 +96,11 @@ def algo_name(config: dict, mode: str) -> str:
     if mode not in ALGOS:
         raise ValueError(f"mode must be one of {sorted(ALGOS)}, got {mode!r}")
     name = config.get("algo.name")
+    coef = float(config[_GAMMA])
+    if mode == "offline" and name in ("edp", "cdp"):  # as edp_cdp.py's run_label: EDP is CDP with gamma 0
+        return "cdp" if coef > 0 else "edp"
     if name is not None:
         return str(name)
-    coef = float(config[_GAMMA])
     if mode == "offline":
         return "cdp" if coef > 0 else "edp"
     base = "cdp" if coef > 0 else "dbc"

@@ -1,18 +1,20 @@
 """Smoke mode of the sota-check, and the log checker of its full runs.
 
     python sota-check/smoke.py                      # CI: tiny EDP + CDP and DBC + CDP multiruns on local data
-    python sota-check/smoke.py --only imitation     # one of the two (offline, imitation)
+    python sota-check/smoke.py --only imitation     # one of them (offline, imitation)
+    python sota-check/smoke.py --only baselines     # the offline baselines BC, IQL, DQL, IDQL (not in the default)
     python sota-check/smoke.py --check DIR [--steps N] [--require eval/normalized_score ...]
 
-The smoke mode runs the examples as the task scripts do (a Hydra multirun over
-``loss.contraction_coef=0,<gamma>``) with tiny networks and a few gradient steps, then checks the logs
-and aggregates them: ``examples/offline_rl/edp_cdp.py`` on a 2000-step PointMaze UMaze dataset
-generated in a temporary Minari folder (20 steps), and ``examples/imitation/dbc_cdp.py`` on 4
-scripted Lift demos generated in a temporary folder (20 steps, short robosuite evaluations); both
-together took 40 s on 2 CPU cores here. ``--check`` only checks runs that exist (the task scripts call it after
-each task). Every run folder (one holding ``.hydra/config.yaml``) must have logged every metric that
-its config implies (:func:`run_required_metrics`, plus ``--require``), finite, up to its final step.
-Exit status 0 when all is well, 1 otherwise (the problems are printed).
+The smoke mode runs the examples as the task scripts do (a Hydra multirun over two rows of the paper's
+tables: ``algo=edp,cdp`` offline, ``loss.contraction_coef=0,<gamma>`` for imitation) with tiny networks and a
+few gradient steps, then checks the logs and aggregates them: ``examples/offline_rl/edp_cdp.py`` on a
+2000-step PointMaze UMaze dataset generated in a temporary Minari folder (20 steps), and
+``examples/imitation/dbc_cdp.py`` on 4 scripted Lift demos generated in a temporary folder (20 steps, short
+robosuite evaluations); both together took 40 s on 2 CPU cores here. ``--only baselines`` runs
+``algo=bc,iql,dql,idql`` of ``edp_cdp.py`` the same way. ``--check`` only checks runs that exist (the task
+scripts call it after each task). Every run folder (one holding ``.hydra/config.yaml``) must have logged
+every metric that its config implies (:func:`run_required_metrics`, plus ``--require``), finite, up to its
+final step. Exit status 0 when all is well, 1 otherwise (the problems are printed).
 """
 from __future__ import annotations
 
@@ -34,12 +36,17 @@ IMITATION_EXAMPLE = ROOT / "examples" / "imitation" / "dbc_cdp.py"
 AGGREGATE = ROOT / "examples" / "offline_rl" / "aggregate.py"  # groups any example's runs by dataset and gamma
 SMOKE_STEPS = 20
 SMOKE_OVERRIDES = [
-    "loss.contraction_coef=0,0.1", "seed=0",
+    "algo=edp,cdp", "seed=0",
     "replay_buffer.pointmaze_steps=2000", "replay_buffer.pointmaze_reference_episodes=2", "replay_buffer.batch_size=64",
     f"optim.gradient_steps={SMOKE_STEPS}", "logger.log_interval=10", "logger.eval_iter=10",
     "logger.checkpoint_interval=10", "logger.eval_episodes=2", "logger.eval_envs=2", "env.max_episode_steps=50",
     "logger.diagnostic_states=4", "logger.progress_bar=false",
     "network.hidden_dim=32", "network.critic_hidden_dim=32", "network.num_steps=5", "network.num_candidates=8",
+]
+# the offline baselines with the same data, steps and evaluation (their own networks made tiny too)
+BASELINE_SMOKE_OVERRIDES = [
+    "algo=bc,iql,dql,idql", *SMOKE_OVERRIDES[1:],
+    "bc.hidden_dim=32", "iql.hidden_dim=32", "idql.value_hidden_dim=32", "idql.num_candidates=8",
 ]
 # a PointMaze run also reports a normalized score and a success rate
 SMOKE_REQUIRED = ["eval/normalized_score", "eval/success_rate"]
@@ -51,8 +58,20 @@ IMITATION_SMOKE_OVERRIDES = [
     "network.hidden_dim=32", "network.num_steps=4", "network.num_extra_steps=2",
 ]
 
+#: what a run of ``examples/offline_rl/edp_cdp.py`` logs when its algorithm's loss is not ``EDPLoss`` (edp, cdp, dql:
+#: :func:`torchrl_cdp.training.required_metrics`), at every log step and at the last one
+OFFLINE_TRAIN_METRICS = {
+    "bc": ("train/loss_bc",),
+    "iql": ("train/loss_actor", "train/loss_qvalue", "train/loss_value", "train/entropy"),
+    "idql": ("train/loss_actor", "train/loss_qvalue", "train/loss_value", "train/loss_diffusion",
+             "train/loss_contraction", "train/state_action_value", "train/state_value"),
+}
+#: the offline algorithms whose policy is not a diffusion sampler: no contraction term, no sampler sensitivity
+OFFLINE_NO_SAMPLER = ("bc", "iql")
 #: what every run of ``examples/imitation/dbc_cdp.py`` logs, at every log step and at the last one
 IMITATION_TRAIN_METRICS = ("train/loss_diffusion", "train/loss_contraction", "train/lr", "train/steps_per_s")
+#: ... but a BC-GMM run (``algo=bc_gmm``), which has a likelihood loss and no sampler
+IMITATION_LIKELIHOOD_METRICS = ("train/loss_bc", "train/lr", "train/steps_per_s")
 #: ... and at every evaluation and at the last step, when it evaluates (``logger.eval_episodes > 0``)
 IMITATION_EVAL_METRICS = ("eval/success_rate", "eval/return", "eval/episode_length", "eval/num_episodes")
 
@@ -62,6 +81,32 @@ def is_imitation_run(config: dict) -> bool:
     return "obs" in config
 
 
+def _algo(config: dict) -> str | None:
+    """``algo.name`` of a run's config; ``None`` for a run made before the ``algo`` switch."""
+    algo = config.get("algo")
+    return algo.get("name") if isinstance(algo, dict) else None
+
+
+def offline_required_metrics(config: dict) -> list[str]:
+    """The metrics a run of ``examples/offline_rl/edp_cdp.py`` with this (Hydra) config must have logged.
+
+    Examples:
+        >>> offline_required_metrics({"algo": {"name": "bc"}, "loss": {"contraction_coef": 0.0},
+        ...                           "logger": {"diagnostic_states": 16}})
+        ['train/loss_bc', 'train/lr', 'train/steps_per_s', 'eval/return']
+    """
+    algo = _algo(config)
+    if algo not in OFFLINE_TRAIN_METRICS:  # EDPLoss: edp, cdp, dql, and the runs without an algo
+        return required_metrics(config)
+    names = [*OFFLINE_TRAIN_METRICS[algo], "train/lr", "train/steps_per_s", "eval/return"]
+    if algo not in OFFLINE_NO_SAMPLER:
+        if float(config["loss"]["contraction_coef"]) > 0:
+            names += CDP_METRICS
+        if config["logger"].get("diagnostic_states"):
+            names.append("eval/sampler_sensitivity")
+    return names
+
+
 def run_required_metrics(config: dict) -> list[str]:
     """The metrics a run with this (Hydra) config must have logged, for either example.
 
@@ -69,15 +114,19 @@ def run_required_metrics(config: dict) -> list[str]:
         >>> run_required_metrics({"obs": "lowdim", "loss": {"contraction_coef": 0.0},
         ...                       "logger": {"eval_episodes": 0, "diagnostic_states": 16}})
         ['train/loss_diffusion', 'train/loss_contraction', 'train/lr', 'train/steps_per_s']
+        >>> run_required_metrics({"obs": "lowdim", "algo": {"name": "bc_gmm"}, "loss": {"contraction_coef": 0.0},
+        ...                       "logger": {"eval_episodes": 2, "diagnostic_states": 16}})[-1]
+        'eval/num_episodes'
     """
     if not is_imitation_run(config):
-        return required_metrics(config)
-    names = list(IMITATION_TRAIN_METRICS)
+        return offline_required_metrics(config)
+    likelihood = _algo(config) == "bc_gmm"
+    names = list(IMITATION_LIKELIHOOD_METRICS if likelihood else IMITATION_TRAIN_METRICS)
     if float(config["loss"]["contraction_coef"]) > 0:
         names += CDP_METRICS
     if config["logger"].get("eval_episodes"):
         names += IMITATION_EVAL_METRICS
-        if config["logger"].get("diagnostic_states"):
+        if config["logger"].get("diagnostic_states") and not likelihood:
             names.append("eval/sampler_sensitivity")
     return names
 
@@ -106,37 +155,42 @@ def check_runs(root: Path, *, steps: int | None = None, require: list[str] = ())
 
 
 def _smoke_multirun(label: str, example: Path, out: Path, env: dict, overrides: list[str],
-                    require: list[str], work: Path, launcher: str) -> list[str]:
-    """One tiny multirun over two gammas of ``example`` into ``out``, its log check and its aggregation."""
+                    require: list[str], work: Path, launcher: str, num_runs: int = 2) -> list[str]:
+    """One tiny multirun of ``num_runs`` runs (two rows of a table) of ``example`` into ``out``, its log check and
+    its aggregation."""
     cmd = [sys.executable, str(example), "-m", f"hydra/launcher={launcher}", f"hydra.sweep.dir={out}", *overrides]
     print("+", " ".join(cmd), flush=True)
     proc = subprocess.run(cmd, env=env, cwd=work, capture_output=True, text=True)
     if proc.returncode != 0:
         return [f"the {label} smoke multirun failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}"]
     problems = check_runs(out, steps=SMOKE_STEPS, require=require)
-    if len(find_runs(out)) != 2:
-        problems.append(f"expected 2 runs ({label}) under {out}, found {len(find_runs(out))}")
+    if len(find_runs(out)) != num_runs:
+        problems.append(f"expected {num_runs} runs ({label}) under {out}, found {len(find_runs(out))}")
     agg = subprocess.run([sys.executable, str(AGGREGATE), str(out)], capture_output=True, text=True, env=env)
     if agg.returncode != 0:
         problems.append(f"aggregate.py failed on the {label} runs (exit {agg.returncode}): {agg.stderr[-2000:]}")
     else:
         print(agg.stdout, end="")
         rows = [line for line in agg.stdout.splitlines() if line.startswith("| ") and "dataset" not in line]
-        if len(rows) != 2:
-            problems.append(f"aggregate.py gave {len(rows)} table rows, expected 2 ({label}):\n{agg.stdout}")
+        if len(rows) != num_runs:
+            problems.append(f"aggregate.py gave {len(rows)} table rows, expected {num_runs} ({label}):\n{agg.stdout}")
     return problems
 
 
-SMOKES = ("offline", "imitation")
+SMOKES = ("offline", "imitation", "baselines")
 
 
 def run_smoke(work: Path, launcher: str, only: str | None = None) -> list[str]:
-    """The offline-RL smoke (into ``work/multirun``) and the imitation smoke (``work/multirun_imitation``)."""
+    """The offline-RL smoke (into ``work/multirun``) and the imitation smoke (``work/multirun_imitation``);
+    ``only="baselines"``: the offline baselines' smoke (``work/multirun_baselines``), which the default skips."""
     env = {**os.environ, "MINARI_DATASETS_PATH": str(work / "minari"), "OMP_NUM_THREADS": "1"}
     problems = []
     if only in (None, "offline"):
         problems += _smoke_multirun("EDP and CDP", EXAMPLE, work / "multirun", env, SMOKE_OVERRIDES,
                                     SMOKE_REQUIRED, work, launcher)
+    if only == "baselines":
+        problems += _smoke_multirun("BC, IQL, DQL and IDQL", EXAMPLE, work / "multirun_baselines", env,
+                                    BASELINE_SMOKE_OVERRIDES, SMOKE_REQUIRED, work, launcher, num_runs=4)
     if only in (None, "imitation"):
         # the first run generates the scripted demos in a temporary folder (under a lock), the second reuses them
         overrides = [*IMITATION_SMOKE_OVERRIDES, f"replay_buffer.root={work / 'robomimic'}"]
@@ -152,7 +206,8 @@ def main(argv=None) -> int:
     parser.add_argument("--require", nargs="*", default=[], help="metrics required besides the config's")
     parser.add_argument("--launcher", default="basic", help="Hydra launcher of the smoke multirun (basic, joblib)")
     parser.add_argument("--workdir", type=Path, default=None, help="keep the smoke run here (default: a temp folder)")
-    parser.add_argument("--only", choices=SMOKES, default=None, help="run one of the two smoke multiruns")
+    parser.add_argument("--only", choices=SMOKES, default=None,
+                        help="run one smoke multirun (default: offline and imitation)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     if args.check is not None:

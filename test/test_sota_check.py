@@ -102,11 +102,12 @@ def test_task_scripts_run_the_papers_settings():
         proc = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=60,
                               env={**os.environ, "DRY_RUN": "1", "D4RL_DIR": "/data/d4rl", "OUT": "/tmp/out"})
         assert proc.returncode == 0, proc.stderr
-        args = dict(arg.split("=", 1) for arg in proc.stdout.split() if "=" in arg)
-        edp, cdp = args["loss.contraction_coef"].split(",")
-        assert float(edp) == 0 and float(cdp) == TABLE6[task]
+        edp, args = (dict(arg.split("=", 1) for arg in line.split() if "=" in arg) for line in proc.stdout.splitlines())
+        assert (edp["algo"], args["algo"]) == ("edp", "cdp") and "loss.contraction_coef" not in edp  # EDP: gamma 0
+        assert float(args["loss.contraction_coef"]) == TABLE6[task]
         assert args["optim.gradient_steps"] == "200000" and args["logger.eval_iter"] == "20000"
-        assert args["resume"] == "true" and args["hydra.sweep.dir"] == f"/tmp/out/{task}"
+        assert args["resume"] == "true" and args["hydra.sweep.dir"] == f"/tmp/out/{task}/cdp"
+        assert edp["hydra.sweep.dir"] == f"/tmp/out/{task}/edp"
         assert (args["network.hidden_dim"], args["optim.actor_lr"], args["loss.ema_every"]) == ("256", "3e-4", "5")
         assert args["loss.contraction_type"] == "frobenius_x0"
         family = task.split("_")[0]
@@ -214,7 +215,7 @@ def test_run_all_selects_task_families_and_reports_unknown_tasks():
                           text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.count("examples/imitation/dbc_cdp.py") == 20  # 10 entries x (DBC, CDP), one multirun each
-    assert proc.stdout.count("examples/offline_rl/edp_cdp.py") == 1
+    assert proc.stdout.count("examples/offline_rl/edp_cdp.py") == 2  # EDP and CDP, one multirun each
     assert "11 task(s), 0 failed" in proc.stdout
     proc = subprocess.run(["bash", str(SOTA / "run_all.sh"), "lift_lowdim_unet"], capture_output=True, text=True,
                           timeout=60, env=env)

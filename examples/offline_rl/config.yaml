@@ -1,10 +1,18 @@
-# EDP / CDP for offline RL: `python examples/offline_rl/edp_cdp.py [key=value ...]`.
+# Offline RL on TorchRL, every row of the paper's Table 1:
+#   python examples/offline_rl/edp_cdp.py [algo=NAME] [key=value ...]
 #
-# The defaults are a quick demo sized for 2 CPU cores: CDP (EDP + the contraction term, gamma 0.1)
-# on a local PointMaze UMaze dataset (generated on first use, about 20 s), 3000 gradient steps with
-# 128-wide networks, evaluated every 1000 steps: a few minutes, no network needed (measured: README.md
-# beside this file). Keys marked "EDP:" differ from EDP's setting for that reason; the paper's tasks
-# run EDP's settings from sota-check/run_edp_cdp_<task>.sh (200k steps, eval every 20k).
+# algo= picks the algorithm (algo/<name>.yaml, which sets what the row needs over this file; command-line
+# overrides beat both): cdp (default: EDP + the contraction term, gamma 0.1), edp (gamma 0), dql (Diffusion-QL),
+# idql, iql, bc. Each algorithm's own knobs live in its section below (bc, iql, idql) whatever the algo, so a
+# sweep can pass e.g. iql.expectile=0.9. The defaults are a quick demo sized for 2 CPU cores: a local PointMaze
+# UMaze dataset (generated on first use, about 20 s), 3000 gradient steps with 128-wide diffusion networks,
+# evaluated every 1000 steps: a few minutes, no network needed (measured: README.md beside this file). Keys
+# marked "EDP:" differ from EDP's setting for that reason; the paper's tasks run EDP's settings from
+# sota-check/run_edp_cdp_<task>.sh (200k steps, eval every 20k; ALGOS=... adds the baselines).
+
+defaults:
+  - _self_
+  - algo: cdp
 
 dataset: pointmaze/umaze  # pointmaze/{umaze,medium,large}: local dataset made on first use (replay_buffer.pointmaze_*);
                           # a Minari id (D4RL/kitchen/complete-v2, D4RL/antmaze/medium-play-v1: `minari download <id>`);
@@ -29,8 +37,9 @@ replay_buffer:
 
 optim:
   gradient_steps: 3000
-  actor_lr: 1.0e-3        # EDP: 3e-4; both decay with a cosine to 0 at gradient_steps
-  critic_lr: 1.0e-3       # EDP: 3e-4
+  actor_lr: 1.0e-3        # EDP: 3e-4; the actor of every algo, decaying with a cosine to 0 at gradient_steps
+  critic_lr: 1.0e-3       # EDP: 3e-4; Q (and V of iql, idql); decays as the actor's for EDP / DQL, constant for the
+                          # IQL critics (iql, idql), as in IQL
 
 network:
   device: null            # null: cuda:0 when available, else cpu
@@ -41,25 +50,30 @@ network:
   critic_hidden_dim: 128  # EDP: 256; twin Q: 3 x (Linear, LayerNorm, Mish)
   prediction: sample      # the denoiser predicts the clean action (EDP) or the noise ("epsilon")
   schedule: linear        # VP schedule: linear or cosine
-  solver: dpmsolver++_2m  # dpmsolver++_2m, ddim (EDP on AntMaze), ddpm or euler
-  num_steps: 15           # solver steps
+  beta_max: 20.0          # the linear schedule's beta at t = 1 (Diffusion-QL's and IDQL's "vp" schedule: 10)
+  solver: dpmsolver++_2m  # dpmsolver++_2m, ddim (EDP on AntMaze), ddpm (Diffusion-QL, IDQL) or euler
+  num_steps: 15           # solver steps (Diffusion-QL, IDQL: 5)
+  time_spacing: logsnr    # solver time grid: logsnr (uniform in log-SNR) or uniform in t (Diffusion-QL's T steps)
   num_candidates: 50      # evaluation policy: actions drawn per state (EDP: 50, AntMaze 200) ...
   weight_temperature: 300.0  # ... one kept with probability softmax(weight_temperature * min Q) (EDP: MuJoCo 300, Kitchen 5)
   sampling_temperature: 0.5  # scale of the initial noise at evaluation (EDP: 0.5); training samples with 1
 
 loss:
-  contraction_coef: 0.1   # gamma; 0 gives plain EDP (paper Table 6 has the best gamma per task)
+  contraction_coef: 0.1   # gamma; 0 gives plain EDP (paper Table 6 has the best gamma per task); algo/*.yaml set it
+                          # (cdp 0.1, the others 0); > 0 on dql or idql puts CDP on top of them; bc and iql refuse it
   contraction_type: step_map  # one of torchrl_cdp.contraction.CONTRACTION_TYPES; step_map is a hinge, 0 while every
                               # solver step contracts by more than beta; the authors' code: frobenius_x0
   contraction_threshold: 0.1  # beta
   contraction_time_fraction: 0.1  # penalise the late 10% of diffusion time (the authors' offline-RL setting)
   num_power_iterations: 3
   contraction_batch_size: null  # penalise only this many samples per batch (cost control); null: all
+  action_approximation: true  # the actor's Q term on a one-step a0 from a noised dataset action (EDP); false: on
+                              # the whole sampling chain, differentiated through every step (Diffusion-QL)
   eta: 0.1                # weight of the Q term (EDP: MuJoCo 1, AntMaze medium play/diverse 2/3, Kitchen 0.005);
                           # small here: in 3000 steps the sparse-reward critic is still far from trained
   gamma: 0.99             # discount
   max_q_backup: false     # AntMaze: V' = max over 10 sampled next actions
-  ema_decay: 0.995        # target actor (the EMA policy) and target critic
+  ema_decay: 0.995        # target critic of every algo that has one, and the EMA actor (the policy) of the diffusion ones
   ema_every: 1            # EDP: 5; update the targets every this many steps ...
   ema_start: 1000         # ... and before this step the target actor follows the actor (Diffusion-QL)
 
@@ -67,16 +81,37 @@ logger:
   backend: csv            # csv (run folder/logs), tensorboard, wandb, or "" for none
   project_name: torchrl_cdp
   group_name: null
-  exp_name: null          # null: cdp_<dataset>_seed<seed> (edp_... when contraction_coef is 0)
+  exp_name: null          # null: <algo>_<dataset>_seed<seed> (edp_..., not cdp_..., when contraction_coef is 0)
   mode: online            # wandb mode: online, offline or disabled
   log_interval: 100       # training metrics: means over this many steps
   eval_iter: 1000         # evaluate every this many steps, and at the end
   eval_episodes: 10       # EDP: 50 (150 in CleanDiffuser)
   eval_envs: 10           # episodes run side by side (one batch through the policy)
   diagnostic_states: 16   # dataset states whose sampler sensitivity |d a0 / d a1| is measured at each evaluation; 0: off
+                          # (diffusion algos only: bc and iql have no sampler)
   checkpoint_interval: 1000  # also at the end
   keep_checkpoints: 2
   progress_bar: true
+
+# --- the baselines' own knobs (read only by their algo) ---
+bc:                       # BC: deterministic MLP, tanh to the action bounds, MSE to the dataset actions
+  hidden_dim: 256         # 2 x 256 ReLU (the D4RL BC baseline); lr: optim.actor_lr
+  num_layers: 2
+iql:                      # IQL (Kostrikov et al. 2022, appendix B): expectile V, TD Q, advantage-weighted
+                          # Tanh-Gaussian actor
+  hidden_dim: 256         # actor (ReLU), twin Q (make_qvalue_network: LayerNorm + Mish) and V (ReLU): num_layers x 256
+  num_layers: 2
+  expectile: 0.7          # tau: MuJoCo 0.7, AntMaze 0.9, Kitchen 0.7
+  temperature: 3.0        # beta, inverse temperature of exp(beta * (Q - V)): MuJoCo 3, AntMaze 10, Kitchen 0.5
+  loss_function: l2       # distance of Q to its TD target: l2 (IQL), l1 or smooth_l1
+idql:                     # IDQL (Hansen-Estruch et al. 2023): IQL's critic and V, a diffusion actor (network.*) by
+                          # behaviour cloning, actions resampled among candidates with weights from the critic
+  expectile: 0.7          # tau of V (MuJoCo 0.7, AntMaze 0.9), and of the expectile weights at evaluation
+  temperature: 3.0        # weighting=softmax: probabilities softmax(temperature * (Q - V))
+  num_candidates: 32      # actions drawn per state at evaluation (IDQL: 32 locomotion, 128 AntMaze)
+  weighting: expectile    # expectile (IDQL's |tau - 1(Q < V)| weights), softmax, or greedy (argmax Q)
+  value_hidden_dim: 128   # EDP demo's width (IDQL / IQL: 256); Q is network.critic_hidden_dim wide, as EDP's
+  value_num_layers: 2
 
 compile:
   compile: false          # torch.compile the update step; EDP only (contraction_coef 0): the contraction term needs

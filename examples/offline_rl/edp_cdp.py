@@ -1,16 +1,21 @@
-"""EDP and CDP (EDP with the contraction loss, Abyaneh et al., ICLR 2026) for offline RL, on TorchRL.
+"""Offline RL on TorchRL: CDP (EDP with the contraction loss, Abyaneh et al., ICLR 2026) and the baselines
+of the paper's Table 1 (BC, IQL, Diffusion-QL, EDP, IDQL), one switch ``algo=...`` on the same data and
+evaluation.
 
-Reads top to bottom: dataset -> evaluation env -> diffusion actor and twin Q -> ``EDPLoss`` ->
-optimiser and cosine schedule -> logger and checkpoints -> training loop with periodic evaluation
-(EMA actor, Q-selection over sampled candidates) -> plot and summary. Config: ``config.yaml`` beside it.
+Reads top to bottom: dataset -> evaluation env -> the algorithm's networks, loss, optimiser groups, target
+updater and evaluation policy (one ``build_*`` function per algorithm, picked by ``algo.name``) -> cosine
+schedule -> logger and checkpoints -> training loop with periodic evaluation -> plot and summary. Config:
+``config.yaml`` beside it, with ``algo/<name>.yaml`` for what each row sets.
 
     python examples/offline_rl/edp_cdp.py                              # CDP on local PointMaze UMaze, CPU
-    python examples/offline_rl/edp_cdp.py loss.contraction_coef=0      # plain EDP
+    python examples/offline_rl/edp_cdp.py algo=edp                     # plain EDP (= loss.contraction_coef=0)
+    python examples/offline_rl/edp_cdp.py algo=iql iql.expectile=0.9   # a baseline: bc, iql, dql, edp, idql
+    python examples/offline_rl/edp_cdp.py algo=dql loss.contraction_coef=0.1   # CDP on top of Diffusion-QL
     python examples/offline_rl/edp_cdp.py dataset=D4RL/kitchen/complete-v2      # after `minari download ...`
     python examples/offline_rl/edp_cdp.py dataset=/data/hopper_medium_replay-v2.hdf5 env.name=Hopper-v5
     bash sota-check/run_edp_cdp_kitchen_complete.sh                    # the paper's settings for a task
     python examples/offline_rl/edp_cdp.py hydra.run.dir=runs/a resume=true       # continue a killed run
-    python examples/offline_rl/edp_cdp.py -m hydra/launcher=joblib loss.contraction_coef=0,0.1 seed=0,1,2
+    python examples/offline_rl/edp_cdp.py -m hydra/launcher=joblib algo=bc,iql,dql,edp,idql,cdp seed=0,1,2
     python examples/offline_rl/aggregate.py multirun/edp_cdp/<date>/<time>       # mean +- std tables
 
 A run folder (``hydra.run.dir``) holds ``logs/<exp_name>/scalars/*.csv`` (CSV backend),
@@ -26,6 +31,7 @@ import re
 import time
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import hydra
 import matplotlib
@@ -38,7 +44,8 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from tensordict.nn import CudaGraphModule  # noqa: E402
 from torch.optim.lr_scheduler import LambdaLR  # noqa: E402
-from torchrl.objectives import SoftUpdate, ValueEstimators, group_optimizers  # noqa: E402
+from torchrl.envs.utils import ExplorationType  # noqa: E402
+from torchrl.objectives import BCLoss, IQLLoss, SoftUpdate, ValueEstimators, group_optimizers  # noqa: E402
 from torchrl.record.loggers import get_logger  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
@@ -52,6 +59,7 @@ from torchrl_cdp.checkpoint import (  # noqa: E402
     state_of,
 )
 from torchrl_cdp.contraction import sampler_sensitivity  # noqa: E402
+from torchrl_cdp.diffusion import make_schedule  # noqa: E402
 from torchrl_cdp.data import (  # noqa: E402
     ObservationNormStats,
     add_action_noise,
@@ -64,6 +72,9 @@ from torchrl_cdp.data import (  # noqa: E402
     prepare_transitions,
 )
 from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores  # noqa: E402
+from torchrl_cdp.modules.idql import IDQLSelectionActor, make_value_network  # noqa: E402
+from torchrl_cdp.modules.offline_baselines import make_bc_actor, make_iql_actor  # noqa: E402
+from torchrl_cdp.objectives.idql import IDQLLoss  # noqa: E402
 from torchrl_cdp.training import config_differences, truncate_scalars  # noqa: E402
 from torchrl_cdp.training import config_value as _get  # noqa: E402
 
@@ -72,6 +83,26 @@ RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "compile.", "netw
                   "env.serial", "replay_buffer.root")
 # metrics without meaning when contraction_coef is 0 (the loss returns NaN for them)
 CONTRACTION_ONLY = ("lambda_max", "contraction_violation")
+# the rows of the paper's Table 1, in its order; the diffusion ones have a sampler to contract and to measure
+ALGOS = ("bc", "iql", "dql", "edp", "idql", "cdp")
+DIFFUSION_ALGOS = ("dql", "edp", "idql", "cdp")
+
+
+def run_label(cfg: DictConfig) -> str:
+    """The algorithm a run is reported as: ``algo.name``, except that EDP and CDP are one algorithm told
+    apart by the coefficient (``algo=cdp loss.contraction_coef=0`` is an EDP run, as runs made before the
+    ``algo`` switch, which sweep ``loss.contraction_coef=0,<gamma>``). Raises on an unknown name and on a
+    contraction term asked of an algorithm without a diffusion sampler."""
+    name = OmegaConf.select(cfg, "algo.name")
+    if name not in ALGOS:
+        raise ValueError(f"algo.name must be one of {list(ALGOS)} (pick one with algo=<name>), got {name!r}")
+    coef = float(cfg.loss.contraction_coef)
+    if name not in DIFFUSION_ALGOS and coef != 0:
+        raise ValueError(f"algo={name} has no diffusion sampler to contract: loss.contraction_coef must be 0, got "
+                         f"{coef}; the contraction term goes on {', '.join(DIFFUSION_ALGOS)}")
+    if name in ("edp", "cdp"):
+        return "cdp" if coef > 0 else "edp"
+    return name
 
 
 def load_transitions(cfg: DictConfig):
@@ -105,14 +136,18 @@ def _slug(name) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "-", name.removeprefix("D4RL/")).strip("-")
 
 
-def evaluate(policy, actor, loss_module, env, cfg, step, ref, diagnostic_obs) -> dict[str, float]:
-    """Roll the Q-selection policy (EMA actor) and measure the EMA sampler's sensitivity."""
-    actor.temperature = cfg.network.sampling_temperature
+def evaluate(agent: "Agent", env, cfg, step, ref, diagnostic_obs) -> dict[str, float]:
+    """Roll the algorithm's evaluation policy and, for a diffusion actor, measure its EMA sampler's sensitivity."""
+    actor = agent.diffusion_actor
+    if actor is not None:
+        actor.temperature = cfg.network.sampling_temperature
     try:
-        result = evaluate_policy(policy, env, cfg.logger.eval_episodes, seed=cfg.seed + step,
-                                 ref_min=None if ref is None else ref[0], ref_max=None if ref is None else ref[1])
+        result = evaluate_policy(agent.policy, env, cfg.logger.eval_episodes, seed=cfg.seed + step,
+                                 ref_min=None if ref is None else ref[0], ref_max=None if ref is None else ref[1],
+                                 exploration_type=agent.exploration_type)
     finally:
-        actor.temperature = 1.0
+        if actor is not None:
+            actor.temperature = 1.0
     metrics = {"eval/return": result["return_mean"], "eval/episode_length": result["length_mean"],
                "eval/wall_time_s": result["wall_time_s"]}
     if "normalized_score_mean" in result:
@@ -122,27 +157,32 @@ def evaluate(policy, actor, loss_module, env, cfg, step, ref, diagnostic_obs) ->
         metrics["eval/success_rate"] = result["success_rate"]
     if "tasks_completed_mean" in result:
         metrics["eval/tasks_completed"] = result["tasks_completed_mean"]
-    if diagnostic_obs is not None:
-        # median over states x 4 noises of the largest singular value of d a0 / d a1 through the solver
+    if diagnostic_obs is not None and actor is not None:
+        # median over states x 4 noises of the largest singular value of d a0 / d a1 through the solver;
+        # DDPM (dql, idql) along one draw of its step noises, the same in every call (a fresh seeded generator)
         num_noises, device = 4, diagnostic_obs.device
         generator = torch.Generator(device=device).manual_seed(step)
         noise = torch.randn(len(diagnostic_obs) * num_noises, actor.action_numel, generator=generator, device=device)
-        with loss_module.target_actor_network_params.to_module(actor):
-            sensitivity = sampler_sensitivity(
-                lambda z: actor.sample(diagnostic_obs, noise=z, num_samples=num_noises).reshape(z.shape), noise)
+
+        def sample(z):
+            step_noise = torch.Generator(device=device).manual_seed(step + 1)
+            return actor.sample(diagnostic_obs, noise=z, num_samples=num_noises, generator=step_noise).reshape(z.shape)
+
+        with agent.loss.target_actor_network_params.to_module(actor):
+            sensitivity = sampler_sensitivity(sample, noise)
         metrics["eval/sampler_sensitivity"] = float(sensitivity.median())
     return metrics
 
 
 def plot_history(history: dict, path: Path, title: str) -> None:
-    """Score and contraction metrics over training, one panel each."""
+    """Score and contraction metrics over training, one panel each ("not logged" where the algorithm has none)."""
     score = "eval/normalized_score" if "eval/normalized_score" in history else "eval/return"
     panels = [
         (score.split("/")[1].replace("_", " "), [score]),
         ("success rate", ["eval/success_rate"]),
         ("lambda_max (training batch)", ["train/lambda_max"]),
         ("loss_contraction", ["train/loss_contraction"]),
-        ("Q", ["train/q_mean", "train/state_action_value", "train/target_value"]),
+        ("Q and V", ["train/q_mean", "train/state_action_value", "train/target_value", "train/state_value"]),
         ("sampler sensitivity |da0/da1| (EMA actor)", ["eval/sampler_sensitivity"]),
     ]
     fig, axes = plt.subplots(2, 3, figsize=(14, 7))
@@ -170,6 +210,107 @@ def plot_history(history: dict, path: Path, title: str) -> None:
     tmp.replace(path)
 
 
+class Agent(NamedTuple):
+    """What the training loop needs of an algorithm, whichever it is."""
+
+    loss: torch.nn.Module          # a TorchRL LossModule
+    loss_keys: tuple[str, ...]     # the entries of its output summed and back-propagated
+    optim_groups: list             # (parameters, learning rate, decays with the cosine schedule)
+    target_updater: SoftUpdate | None
+    policy: torch.nn.Module        # what evaluate_policy rolls
+    exploration_type: ExplorationType  # ... under this exploration type
+    diffusion_actor: ContractiveDiffusionActor | None = None  # the sampler (its EMA parameters in loss.target_*)
+
+
+def make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device) -> ContractiveDiffusionActor:
+    """The diffusion actor of dql, edp, idql and cdp: Diffusion-QL's MLP denoiser and the ``network.*`` sampler."""
+    if cfg.network.schedule == "linear":
+        schedule = make_schedule("linear", beta_max=float(cfg.network.beta_max))
+    elif float(cfg.network.beta_max) != 20.0:
+        raise ValueError(f"network.beta_max sets the linear schedule only; got network.schedule="
+                         f"{cfg.network.schedule!r} with network.beta_max={cfg.network.beta_max}")
+    else:
+        schedule = cfg.network.schedule
+    return ContractiveDiffusionActor(
+        action_dim, obs_dim, spec=action_spec, schedule=schedule, prediction=cfg.network.prediction,
+        solver=cfg.network.solver, num_steps=cfg.network.num_steps, time_spacing=cfg.network.time_spacing,
+        denoiser_kwargs={"hidden_dim": cfg.network.hidden_dim, "num_layers": cfg.network.num_layers}).to(device)
+
+
+def contraction_kwargs(cfg) -> dict:
+    return {"contraction_coef": float(cfg.loss.contraction_coef), "contraction_type": cfg.loss.contraction_type,
+            "contraction_threshold": cfg.loss.contraction_threshold,
+            "contraction_time_fraction": cfg.loss.contraction_time_fraction,
+            "num_power_iterations": cfg.loss.num_power_iterations,
+            "contraction_batch_size": cfg.loss.contraction_batch_size}
+
+
+def build_edp(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+    """edp, cdp and dql: ``EDPLoss`` (one-step or whole-chain Q term), twin Q, EMA actor through ``QSelectionActor``."""
+    actor = make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device)
+    qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
+    loss = EDPLoss(actor, qvalue, eta=cfg.loss.eta, action_approximation=cfg.loss.action_approximation,
+                   max_q_backup=cfg.loss.max_q_backup, **contraction_kwargs(cfg))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
+    policy = QSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.network.num_candidates,
+                                       temperature=cfg.network.weight_temperature)
+    return Agent(loss, ("loss_actor", "loss_qvalue"),
+                 [(loss.actor_network_params, cfg.optim.actor_lr, True),
+                  (loss.qvalue_network_params, cfg.optim.critic_lr, True)],
+                 SoftUpdate(loss, tau=1.0 - cfg.loss.ema_decay), policy, ExplorationType.RANDOM,
+                 loss.actor_network)
+
+
+def build_idql(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+    """idql: ``IDQLLoss`` (IQL critic and V, diffusion BC actor), EMA actor through ``IDQLSelectionActor``."""
+    actor = make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device)
+    qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
+    value = make_value_network(obs_dim, hidden_dim=cfg.idql.value_hidden_dim,
+                               num_layers=cfg.idql.value_num_layers).to(device)
+    loss = IDQLLoss(actor, qvalue, value, expectile=cfg.idql.expectile, **contraction_kwargs(cfg))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
+    policy = IDQLSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.idql.num_candidates,
+                                          weighting=cfg.idql.weighting, temperature=cfg.idql.temperature)
+    # IQL's schedules: the actor's learning rate decays, the critic's and the value's stay constant
+    return Agent(loss, ("loss_actor", "loss_qvalue", "loss_value"),
+                 [(loss.actor_network_params, cfg.optim.actor_lr, True),
+                  (loss.qvalue_network_params, cfg.optim.critic_lr, False),
+                  (loss.value_network_params, cfg.optim.critic_lr, False)],
+                 SoftUpdate(loss, tau=1.0 - cfg.loss.ema_decay), policy, ExplorationType.RANDOM,
+                 loss.actor_network)
+
+
+def build_iql(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+    """iql: TorchRL's ``IQLLoss`` on a Tanh-Gaussian actor, twin Q and V, evaluated at the actor's deterministic
+    sample. The loss shares the actor's parameters (TorchRL's functional copy holds none), so the policy is the
+    actor itself, as in TorchRL's IQL example."""
+    width, depth = cfg.iql.hidden_dim, cfg.iql.num_layers
+    actor = make_iql_actor(obs_dim, action_dim, action_spec, hidden_dim=width, num_layers=depth).to(device)
+    qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=width, num_layers=depth).to(device)
+    value = make_value_network(obs_dim, hidden_dim=width, num_layers=depth).to(device)
+    loss = IQLLoss(actor, qvalue, value, loss_function=cfg.iql.loss_function, temperature=cfg.iql.temperature,
+                   expectile=cfg.iql.expectile)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
+    return Agent(loss, ("loss_actor", "loss_qvalue", "loss_value"),
+                 [(loss.actor_network_params, cfg.optim.actor_lr, True),
+                  (loss.qvalue_network_params, cfg.optim.critic_lr, False),
+                  (loss.value_network_params, cfg.optim.critic_lr, False)],
+                 SoftUpdate(loss, tau=1.0 - cfg.loss.ema_decay), actor, ExplorationType.DETERMINISTIC)
+
+
+def build_bc(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+    """bc: TorchRL's ``BCLoss`` (MSE) on a deterministic tanh MLP, evaluated as it is (it shares the loss's
+    parameters, as the IQL actor does)."""
+    actor = make_bc_actor(obs_dim, action_dim, action_spec, hidden_dim=cfg.bc.hidden_dim,
+                          num_layers=cfg.bc.num_layers).to(device)
+    loss = BCLoss(actor, loss_function="l2")
+    return Agent(loss, ("loss_bc",), [(loss.actor_network_params, cfg.optim.actor_lr, True)], None, actor,
+                 ExplorationType.DETERMINISTIC)
+
+
+BUILDERS = {"bc": build_bc, "iql": build_iql, "dql": build_edp, "edp": build_edp, "idql": build_idql, "cdp": build_edp}
+
+
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
 def main(cfg: DictConfig) -> float | None:
     config = OmegaConf.to_container(cfg, resolve=True)
@@ -178,6 +319,8 @@ def main(cfg: DictConfig) -> float | None:
         torch.set_num_threads(cfg.network.num_threads)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     coef = float(cfg.loss.contraction_coef)
+    label = run_label(cfg)  # the algorithm, checked before any work
+    diffusion = cfg.algo.name in DIFFUSION_ALGOS
 
     # --- resume: a checkpoint brings its run folder, observation statistics and history ---
     resume_path = CheckpointManager(run_dir / "checkpoints").resolve_resume(cfg.resume)
@@ -225,41 +368,29 @@ def main(cfg: DictConfig) -> float | None:
     if ref is None and cfg.env.name:
         ref = reference_scores(cfg.env.name)
     diagnostic_obs = None
-    if cfg.logger.diagnostic_states:
+    if cfg.logger.diagnostic_states and diffusion:
         pick = torch.randperm(len(transitions), generator=torch.Generator().manual_seed(cfg.seed))
         diagnostic_obs = transitions["observation"][pick[: cfg.logger.diagnostic_states]].to(device)
 
-    # --- actor, critic, loss ---
-    actor = ContractiveDiffusionActor(
-        action_dim, obs_dim, spec=action_spec, schedule=cfg.network.schedule, prediction=cfg.network.prediction,
-        solver=cfg.network.solver, num_steps=cfg.network.num_steps,
-        denoiser_kwargs={"hidden_dim": cfg.network.hidden_dim, "num_layers": cfg.network.num_layers}).to(device)
-    qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
-    loss_module = EDPLoss(
-        actor, qvalue, eta=cfg.loss.eta, contraction_coef=coef, contraction_type=cfg.loss.contraction_type,
-        contraction_threshold=cfg.loss.contraction_threshold,
-        contraction_time_fraction=cfg.loss.contraction_time_fraction,
-        num_power_iterations=cfg.loss.num_power_iterations, contraction_batch_size=cfg.loss.contraction_batch_size,
-        max_q_backup=cfg.loss.max_q_backup)
-    loss_module.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
-    target_updater = SoftUpdate(loss_module, tau=1.0 - cfg.loss.ema_decay)
-    eval_actor = loss_module.actor_network  # the functional copy that EMA parameters are loaded into
-    policy = QSelectionActor.from_loss(loss_module, use_target=True, num_candidates=cfg.network.num_candidates,
-                                       temperature=cfg.network.weight_temperature)
+    # --- the algorithm: networks, loss, optimiser groups, target updater, evaluation policy ---
+    agent = BUILDERS[cfg.algo.name](cfg, obs_dim, action_dim, action_spec, device)
+    loss_module = agent.loss
 
-    # --- optimiser: Adam on actor and critic, cosine decay to 0 at gradient_steps ---
+    # --- optimiser: Adam per network; the actor's lr (and EDP's critic's) decays with a cosine to 0 at the end ---
     # fused Adam (one kernel for all parameters; CPU and CUDA): part of the EDP iteration speed-up
     # measured by benchmarks/bench_edp.py
-    optimizer = group_optimizers(
-        torch.optim.Adam(loss_module.actor_network_params.parameters(), lr=cfg.optim.actor_lr, fused=True),
-        torch.optim.Adam(loss_module.qvalue_network_params.parameters(), lr=cfg.optim.critic_lr, fused=True))
+    optimizer = group_optimizers(*[torch.optim.Adam(params.parameters(), lr=lr, fused=True)
+                                   for params, lr, _ in agent.optim_groups])
     total_steps = cfg.optim.gradient_steps
-    # closed form in the step, so resuming with more gradient_steps stretches the schedule
-    scheduler = LambdaLR(optimizer, lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps)))
+
+    def cosine(step):  # closed form in the step, so resuming with more gradient_steps stretches the schedule
+        return 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
+
+    scheduler = LambdaLR(optimizer, [cosine if decays else (lambda step: 1.0) for _, _, decays in agent.optim_groups])
 
     # --- logger, history, restored state ---
     exp_name = state["exp_name"] if state is not None else (
-        cfg.logger.exp_name or f"{'cdp' if coef > 0 else 'edp'}_{_slug(cfg.dataset)}_seed{cfg.seed}")
+        cfg.logger.exp_name or f"{label}_{_slug(cfg.dataset)}_seed{cfg.seed}")
     step, history = 0, {}
     if state is not None:
         load_state_into(state, loss=loss_module, optimizer=optimizer, scheduler=scheduler,
@@ -293,10 +424,10 @@ def main(cfg: DictConfig) -> float | None:
             "logger": logger.state_dict() if logger is not None else None,
         })
 
-    # --- one gradient step on actor and critic (targets and schedule are stepped outside) ---
+    # --- one gradient step on every network (targets and schedule are stepped outside) ---
     def update(batch):
         loss_td = loss_module(batch)
-        (loss_td["loss_actor"] + loss_td["loss_qvalue"]).backward()
+        sum(loss_td[key] for key in agent.loss_keys).backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         return loss_td.detach()
@@ -315,9 +446,9 @@ def main(cfg: DictConfig) -> float | None:
         update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
 
     def update_targets() -> None:
-        if step % cfg.loss.ema_every == 0:
-            target_updater.step()
-        if step < cfg.loss.ema_start:  # the EMA actor starts from the actor, as in Diffusion-QL
+        if agent.target_updater is not None and step % cfg.loss.ema_every == 0:
+            agent.target_updater.step()
+        if diffusion and step < cfg.loss.ema_start:  # the EMA actor starts from the actor, as in Diffusion-QL
             with torch.no_grad():
                 loss_module.target_actor_network_params.update_(loss_module.actor_network_params.detach())
 
@@ -345,11 +476,11 @@ def main(cfg: DictConfig) -> float | None:
             means = {k: float(v) for k, v in (sums / count).items() if not (coef == 0 and k in CONTRACTION_ONLY)}
             log({**{f"train/{k}": v for k, v in means.items()}, "train/lr": scheduler.get_last_lr()[0],
                  "train/steps_per_s": count / train_time})
-            postfix["loss_q"] = f"{means['loss_qvalue']:.3g}"
+            postfix["loss"] = f"{sum(means[key] for key in agent.loss_keys):.3g}"
             progress.set_postfix(postfix)
             sums, count, train_time = None, 0, 0.0
         if step % cfg.logger.eval_iter == 0 or step == total_steps:
-            metrics = evaluate(policy, eval_actor, loss_module, eval_env, cfg, step, ref, diagnostic_obs)
+            metrics = evaluate(agent, eval_env, cfg, step, ref, diagnostic_obs)
             log(metrics)
             postfix["score"] = f"{metrics.get('eval/normalized_score', metrics['eval/return']):.1f}"
             progress.set_postfix(postfix)
@@ -363,7 +494,8 @@ def main(cfg: DictConfig) -> float | None:
     if not (run_dir / "training_curves.png").exists():  # resumed at the last step: nothing was plotted
         plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({dataset_name})")
     final = {name: rows[-1][1] for name, rows in history.items() if name.startswith("eval/") and rows}
-    summary = {"dataset": str(cfg.dataset), "dataset_id": dataset_name, "contraction_coef": coef, "seed": cfg.seed,
+    summary = {"algo": label, "dataset": str(cfg.dataset), "dataset_id": dataset_name, "contraction_coef": coef,
+               "seed": cfg.seed,
                "gradient_steps": step, "steps_this_session": step - start_step, "wall_time_s": wall_time,
                "final": final}
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
