@@ -12,6 +12,9 @@
 #   bash sota-check/run_all.sh hopper_medium lift_lowdim_mlp # some tasks (names of run_{edp,dbc}_cdp_<task>.sh)
 #   ALGOS=table2 bash sota-check/run_all.sh imitation        # every Table 2 column (BC-GMM, DP-DiT, DP-Unet,
 #                                                            # DBC-DiT, CDP-DiT, CDP-Unet) on every imitation entry
+#   ALGOS=bc,iql,dql,edp,idql,cdp bash sota-check/run_all.sh offline   # every Table 1 column on every offline task
+#                                                            # (ALGOS names the rows of one family: set it for
+#                                                            # `offline` or for `imitation`, not for both in one call)
 #   LAUNCHER=submitit_slurm SLURM_ARGS="hydra.launcher.partition=gpu hydra.launcher.gpus_per_node=1" \
 #       bash sota-check/run_all.sh                           # every run a SLURM job (see common.sh)
 #

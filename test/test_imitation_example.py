@@ -299,10 +299,11 @@ def test_unknown_dataset_path_says_how_to_download(tmp_path, robomimic_root):
     with pytest.raises(FileNotFoundError, match=r"no such file. Robomimic's datasets: `python -m "
                                                 r"robomimic.scripts.download_datasets"):
         run_in_process([f"dataset={tmp_path / 'lift' / 'ph' / 'low_dim_v15.hdf5'}"], tmp_path / "run", robomimic_root)
-    with pytest.raises(ValueError, match=r"dataset='lift': expected scripted/<task> \(can, lift\) or the path"):
+    with pytest.raises(ValueError, match=r"dataset='lift': expected scripted/<task> \(can, lift, square\) or the path"):
         run_in_process(["dataset=lift"], tmp_path / "run", robomimic_root)
-    with pytest.raises(ValueError, match="the scripted demos cover the tasks \\['can', 'lift'\\], not 'square'"):
-        run_in_process(["dataset=scripted/square"], tmp_path / "run", robomimic_root)
+    with pytest.raises(ValueError,
+                       match="the scripted demos cover the tasks \\['can', 'lift', 'square'\\], not 'transport'"):
+        run_in_process(["dataset=scripted/transport"], tmp_path / "run", robomimic_root)
 
 
 def test_a_file_that_is_not_robomimic_format_is_a_clear_error(tmp_path, robomimic_root):

@@ -17,7 +17,7 @@ defaults:
   - _self_
   - algo: cdp
 
-dataset: scripted/lift    # scripted/{lift,can}: scripted demos generated on first use (replay_buffer.scripted_*);
+dataset: scripted/lift    # scripted/{lift,can,square}: scripted demos generated on first use (replay_buffer.scripted_*);
                           # or the path of a robomimic HDF5 file, e.g. $ROBOMIMIC_DIR/lift/ph/low_dim_v15.hdf5
                           # (image observations: image_v15.hdf5; download: README.md beside this file)
 obs: lowdim               # lowdim: robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos, object (robomimic low-dim);

@@ -1,7 +1,13 @@
-"""Scripted robosuite demos in Robomimic HDF5: layout, replay, variety, reuse, CLI, bad input."""
+"""Scripted robosuite demos in Robomimic HDF5: layout, replay, variety, reuse, CLI, bad input.
+
+Lift carries most checks; PickPlaceCan and Square (NutAssemblySquare) get one small file each:
+Square's, made through the CLI, is also checked against the TorchRL env wrapper that evaluates it.
+"""
 from __future__ import annotations
 
+import contextlib
 import doctest
+import io
 import json
 import tempfile
 
@@ -15,7 +21,9 @@ from torchrl_cdp.data import scripted_demos  # noqa: E402
 from torchrl_cdp.data.generate import main as generate_main  # noqa: E402
 from torchrl_cdp.data.scripted_demos import (  # noqa: E402
     APPROACH_MODES,
+    CARRY_MODES,
     GENERATION_ATTR,
+    GRASP_YAWS,
     check_offscreen_rendering,
     ensure_robomimic_dataset,
     generate_robomimic_dataset,
@@ -35,6 +43,7 @@ ROBOT_KEYS = {
     "robot0_joint_acc", "robot0_joint_pos", "robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_joint_vel",
 }
 OBS_SHAPES = {"robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,), "robot0_joint_pos": (7,)}
+SQUARE_DEMOS = 2
 
 
 @pytest.fixture(scope="module")
@@ -188,6 +197,123 @@ def test_can_demo_succeeds_and_replays(tmp_path):
             env.step(action)
         assert env._check_success()
         env.close()
+
+
+@pytest.fixture(scope="module")
+def square_cli(tmp_path_factory):
+    """Two Square demos generated through the CLI (about 5 s): (file, printed message)."""
+    root = tmp_path_factory.mktemp("robomimic_square")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        argv = ["robomimic", "--task", "square", "--demos", str(SQUARE_DEMOS), "--root", str(root)]
+        assert generate_main(argv) == 0
+    return robomimic_dataset_path("square", SQUARE_DEMOS, root=root), out.getvalue()
+
+
+@pytest.fixture
+def square_file(square_cli):
+    return square_cli[0]
+
+
+def test_square_cli_message(square_cli):
+    path, message = square_cli
+    assert f"square: {SQUARE_DEMOS} demos" in message and "(generated" in message and str(path) in message
+
+
+def test_square_layout(square_file):
+    with h5py.File(square_file, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        assert (env_args["env_name"], env_args["type"]) == ("NutAssemblySquare", 1)
+        assert env_args["env_kwargs"] == robomimic_env_args("square")["env_kwargs"]
+        assert env_args["env_kwargs"]["horizon"] == 500  # the paper's Square limit
+        generation = json.loads(f["data"].attrs[GENERATION_ATTR])
+        assert generation["task"] == "square" and generation["num_demos"] == SQUARE_DEMOS
+        approaches = set()
+        for demo in _demos(f):
+            steps = int(demo.attrs["num_samples"])
+            assert steps < 500
+            info = json.loads(demo.attrs["ep_info"])
+            assert info["task"] == "square" and info["grasp_yaw"] in GRASP_YAWS and info["carry"] in CARRY_MODES
+            approaches.add(info["approach"])
+            actions = demo["actions"][()]
+            assert actions.shape == (steps, 7) and np.abs(actions).max() <= 1.0
+            assert demo["rewards"][-1] == 1.0 and demo["dones"][-1] == 1
+            np.testing.assert_array_equal(demo["dones"][()] == 1, demo["rewards"][()] > 0)
+            for group in ("obs", "next_obs"):
+                assert set(demo[group]) == ROBOT_KEYS | {"object"}
+                # robomimic's Square "object": nut-to-eef pos and quat, nut pos and quat
+                assert demo[f"{group}/object"].shape == (steps, 14)
+            for key in demo["obs"]:
+                np.testing.assert_array_equal(demo[f"next_obs/{key}"][:-1], demo[f"obs/{key}"][1:])
+            assert sum(demo[f"obs/{key}"].shape[1] for key in LOWDIM_KEYS) == 23
+            # the gripper ends open (released the nut) and away from the nut
+            nut, eef = demo["next_obs/object"][-1, 7:10], demo["next_obs/robot0_eef_pos"][-1]
+            assert np.linalg.norm(nut - eef) > 0.0425
+        assert len(approaches) == SQUARE_DEMOS  # balanced approach modes
+        assert not np.array_equal(f["data/demo_0/actions"][:20], f["data/demo_1/actions"][:20])
+
+
+def test_square_every_demo_succeeds_on_replay(square_file):
+    with h5py.File(square_file, "r") as f:
+        env = _rebuild(f["data"].attrs["env_args"], f["data/demo_0"].attrs["model_file"])
+        peg = env.sim.data.body_xpos[env.peg1_body_id]
+        for demo in _demos(f):
+            states = demo["states"][()]
+            env.sim.set_state_from_flattened(states[-1])  # within the success hold
+            env.sim.forward()
+            assert env._check_success()
+            env.sim.set_state_from_flattened(states[0])
+            env.sim.forward()
+            assert not env._check_success()
+            for action in demo["actions"][()]:
+                obs, *_ = env.step(action)
+            assert env._check_success()  # the nut is around the square peg, the gripper away
+            np.testing.assert_allclose(obs["SquareNut_pos"][:2], peg[:2], atol=0.03)
+            np.testing.assert_allclose(obs["SquareNut_pos"], demo["next_obs/object"][-1, 7:10], atol=0.01)
+        env.close()
+
+
+def test_square_observations_match_the_env_wrapper(square_file):
+    """The evaluation env (built from the file's env_args) sees what the file holds, at reset and on replay."""
+    import torch
+    from torchrl.envs.utils import step_mdp
+
+    from torchrl_cdp.envs.robosuite import ROBOMIMIC_LOWDIM_KEYS, make_robomimic_env
+
+    with h5py.File(square_file, "r") as f:
+        env = make_robomimic_env(f["data"].attrs["env_args"], seed=0)
+        assert env.observation_spec["observation"].shape == (23,)
+        demo = f["data/demo_0"]
+        obs = np.concatenate([demo[f"obs/{key}"][()] for key in ROBOMIMIC_LOWDIM_KEYS], axis=-1)
+        next_obs = np.concatenate([demo[f"next_obs/{key}"][()] for key in ROBOMIMIC_LOWDIM_KEYS], axis=-1)
+        # the generator reset robosuite's generator to (seed, attempt): the wrapper's reset starts there too
+        scripted_demos._seed_env(env.robosuite_env, [0, json.loads(demo.attrs["ep_info"])["attempt"]])
+        td = env.reset()
+        np.testing.assert_array_equal(env.robosuite_env.sim.get_state().flatten(), demo["states"][0])
+        # exact, the nut-to-eef pose included (robosuite's reset observation leaves it stale)
+        np.testing.assert_allclose(td["observation"].numpy(), obs[0], rtol=0, atol=1e-6)
+        first_done = int(np.argmax(demo["dones"][()]))
+        for t, action in enumerate(demo["actions"][: first_done + 1]):
+            td["action"] = torch.as_tensor(action, dtype=torch.float32)
+            td = env.step(td)
+            # positions (eef, nut) track the file; states give the substep-exact pose, a rollout the
+            # pose one substep earlier, and the wrapper's actions are float32
+            np.testing.assert_allclose(td["next", "observation"][:3].numpy(), next_obs[t, :3], atol=2e-3)
+            np.testing.assert_allclose(td["next", "observation"][16:19].numpy(), next_obs[t, 16:19], atol=2e-3)
+            assert td["next", "success"].item() == (t == first_done)  # success first at the file's first done
+            td = step_mdp(td)
+        assert td["terminated"].item()
+        env.close()
+
+
+def test_square_plans():
+    plans = [sample_expert_plan("square", np.random.default_rng(seed)) for seed in range(64)]
+    assert {plan.carry for plan in plans} == set(CARRY_MODES) and {plan.grasp_yaw for plan in plans} == set(GRASP_YAWS)
+    assert all(0.004 <= plan.handle_offset <= 0.012 and 0.025 <= plan.release_height <= 0.045 for plan in plans)
+    assert len({plan.handle_offset for plan in plans}) == 64
+    assert any(0 <= plan.pause_phase < 10 for plan in plans)  # ten phases to pause before
+    # the other tasks draw nothing more than before
+    assert sample_expert_plan("lift", np.random.default_rng(0)).handle_offset == 0.0
 
 
 def test_ensure_reuses_and_rejects_other_settings(lift_file):

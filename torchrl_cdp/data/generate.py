@@ -5,6 +5,8 @@ Usage::
     python -m torchrl_cdp.data.generate pointmaze --maze medium --steps 1000000 [--seed 0] [--root DIR]
     python -m torchrl_cdp.data.generate robomimic --task lift --demos 200 [--images] [--seed 0] [--out FILE]
 
+``--task`` is ``lift`` (Lift), ``can`` (PickPlaceCan) or ``square`` (NutAssemblySquare).
+
 PointMaze datasets are written under ``--root`` (default ``$MINARI_DATASETS_PATH``, else
 ``~/.minari/datasets``) with id ``torchrl_cdp/pointmaze/<maze>-<steps>steps-seed<seed>-v0``.
 Robomimic files go to ``--out``, else under ``--root`` (default ``$TORCHRL_CDP_ROBOMIMIC_PATH``,
@@ -41,7 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     robomimic = tasks.add_parser("robomimic", help="scripted robosuite demos written in Robomimic HDF5 format")
     # dest differs from "task", which names the subcommand
-    robomimic.add_argument("--task", dest="robomimic_task", choices=sorted(ROBOMIMIC_TASKS), required=True)
+    robomimic.add_argument(
+        "--task", dest="robomimic_task", choices=sorted(ROBOMIMIC_TASKS), required=True,
+        help=", ".join(f"{task} ({env_name})" for task, env_name in ROBOMIMIC_TASKS.items()),
+    )
     robomimic.add_argument("--demos", type=int, default=200, help="successful demos to keep (default 200)")
     robomimic.add_argument("--images", action="store_true", help="also store agentview / eye-in-hand images")
     robomimic.add_argument("--image-size", type=int, default=84, help="image height and width (default 84)")
