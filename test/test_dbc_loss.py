@@ -5,7 +5,6 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 import torchrl_cdp.objectives.common as common
-import torchrl_cdp.objectives.dbc as dbc
 from torchrl_cdp import ContractiveDiffusionActor, DBCLoss
 from torchrl_cdp.contraction import CONTRACTION_TYPES
 
@@ -145,7 +144,7 @@ def test_coef_zero_computes_no_jacobian(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("contraction computed with contraction_coef=0")
 
-    monkeypatch.setattr(dbc, "contraction_term", boom)
+    monkeypatch.setattr(common, "contraction_term", boom)  # DBCLoss calls it through common
     monkeypatch.setattr(common, "contraction_penalty", boom)
     td = batch()
     DBCLoss(make_actor(), contraction_coef=0.0)(td)  # must not raise

@@ -10,7 +10,6 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, exploration_type, set_exploration_type
 from torchrl.objectives import IQLLoss, SoftUpdate, ValueEstimators
 
-import torchrl_cdp.objectives.idql as idql_objectives
 from torchrl_cdp import ContractiveDiffusionActor, DBCLoss
 from torchrl_cdp.modules import QSelectionActor, make_qvalue_network
 from torchrl_cdp.modules.idql import (
@@ -183,14 +182,16 @@ def test_actor_loss_is_dbc_with_the_same_draws(monkeypatch):
 
 
 def test_contraction_term_runs_only_when_the_coefficient_is_positive(monkeypatch):
+    import torchrl_cdp.objectives.common as common  # where IDQLLoss's actor loss looks it up
+
     calls = []
-    original = idql_objectives.contraction_term
+    original = common.contraction_term
 
     def spy(*args, **kwargs):
         calls.append(args[-1].coef)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(idql_objectives, "contraction_term", spy)
+    monkeypatch.setattr(common, "contraction_term", spy)
     td = transitions()
     out0 = make_loss(contraction_coef=0.0)(td.clone())
     assert calls == [] and torch.isnan(out0["lambda_max"]) and out0["loss_contraction"] == 0

@@ -130,3 +130,16 @@ def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Te
         sub_hinge, _ = penalty(noisy[active], tc[active], sub_cond)
         out = out.index_put((active,), sub_hinge)
     return out, lam
+
+
+def behaviour_cloning_terms(actor, action: torch.Tensor, observation, settings: ContractionSettings):
+    """The actor objective of :class:`~torchrl_cdp.DBCLoss` and :class:`~torchrl_cdp.objectives.IDQLLoss`:
+    per-sample diffusion loss ``[*B]``, ``settings.coef * mean(L_c)`` (a scalar, 0 without contraction),
+    and the detached means of ``lambda_max`` and of the penalty (NaN without contraction). Call it with
+    the actor's parameters in place (``params.to_module(actor)``)."""
+    loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
+    if settings.coef > 0:
+        penalty, lam = contraction_term(actor, flat, noise, t, cond, settings)
+        return loss_diff, settings.coef * penalty.mean(), lam.detach().mean(), penalty.detach().mean()
+    nan = torch.full((), float("nan"), device=flat.device)
+    return loss_diff, torch.zeros((), device=flat.device, dtype=flat.dtype), nan, nan

@@ -10,7 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
-from .common import ContractionSettings, contraction_term, diffusion_loss
+from .common import ContractionSettings, behaviour_cloning_terms
 
 __all__ = ["DBCLoss"]
 
@@ -128,20 +128,13 @@ class DBCLoss(LossModule):
             observation = tensordict.select(*obs_keys)
         else:
             observation = tensordict.get(obs_keys[0]) if obs_keys else None
-        settings = self.contraction
         with self.actor_network_params.to_module(self.actor_network):
-            actor = self.actor_network
-            loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
-            if settings.coef > 0:
-                penalty, lam = contraction_term(actor, flat, noise, t, cond, settings)
-                loss_contr = settings.coef * penalty.mean()
-                lam_mean, violation = lam.mean(), penalty.detach().mean()
-            else:
-                loss_contr = torch.zeros((), device=flat.device)
-                lam_mean = violation = torch.full((), float("nan"), device=flat.device)
+            loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
+                self.actor_network, action, observation, self.contraction)
+        num_samples = loss_diff.numel()
         loss_diff = self._reduce_loss(loss_diff, tensordict)
         if self.reduction == "sum":
-            loss_contr = loss_contr * flat.shape[0]
+            loss_contr = loss_contr * num_samples
         return TensorDict({
             "loss_diffusion": loss_diff,
             "loss_contraction": loss_contr,

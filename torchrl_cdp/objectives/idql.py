@@ -18,7 +18,7 @@ from torchrl.objectives import IQLLoss
 from torchrl.objectives.utils import ValueEstimators
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
-from .common import ContractionSettings, _check_finite, contraction_term, diffusion_loss
+from .common import ContractionSettings, _check_finite, behaviour_cloning_terms
 
 __all__ = ["IDQLLoss"]
 
@@ -246,17 +246,9 @@ class IDQLLoss(IQLLoss):
                          "actor_loss")
         self._batch_shape(tensordict)
         action = tensordict.get(self.tensor_keys.action)
-        settings = self.contraction
         with self.actor_network_params.to_module(actor):
-            observation = actor.read_observation(tensordict)
-            loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
-            if settings.coef > 0:
-                penalty, lam = contraction_term(actor, flat, noise, t, cond, settings)
-                loss_contr = settings.coef * penalty.mean()
-                lam_mean, violation = lam.detach().mean(), penalty.detach().mean()
-            else:
-                loss_contr = torch.zeros((), device=flat.device, dtype=flat.dtype)
-                lam_mean = violation = torch.full((), float("nan"), device=flat.device)
+            loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
+                actor, action, actor.read_observation(tensordict), self.contraction)
         # the contraction term is one number per batch (possibly on a sub-batch): spread over the samples
         loss_actor = self._reduce_loss(loss_diff + loss_contr, tensordict=tensordict)
         with torch.no_grad():
