@@ -1,4 +1,4 @@
-"""Policy networks of the non-diffusion offline-RL baselines of the paper's Table 1: BC and IQL.
+"""Policy networks of the non-diffusion offline-RL baselines: BC and IQL (the paper's Table 1), and FQL.
 
 Both are plain TorchRL actors, so the losses are TorchRL's own: :func:`make_bc_actor` is a
 deterministic MLP whose output goes through a ``tanh`` scaled to the action bounds (a TorchRL
@@ -7,6 +7,11 @@ deterministic MLP whose output goes through a ``tanh`` scaled to the action boun
 with a :class:`~torchrl.modules.TanhNormal`, trained with :class:`~torchrl.objectives.IQLLoss`'s
 advantage-weighted likelihood and evaluated at its deterministic sample). IQL's paper (Kostrikov et
 al. 2022, appendix B) uses 2 x 256 ReLU layers for the actor, as the defaults here.
+
+:func:`make_fql_loss` builds flow Q-learning (Park, Li and Levine 2025), a row beyond the paper, on
+TorchRL's own :class:`~torchrl.objectives.FQLLoss` (new in torchrl 0.15; :func:`fql_unavailable` says why
+it cannot be used with an older torchrl): a flow-matching behaviour policy, a one-step policy distilled
+from it while it maximises Q, and a Q ensemble. :func:`make_fql_policy` is its evaluation policy.
 
 Example:
     >>> import torch
@@ -33,8 +38,11 @@ from torch import nn
 from torchrl.data import Bounded, TensorSpec
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, Actor, ProbabilisticActor, TanhNormal
+from torchrl.objectives import ValueEstimators
 
-__all__ = ["ScaledTanh", "make_bc_actor", "make_iql_actor"]
+from .q_selection import make_qvalue_network
+
+__all__ = ["ScaledTanh", "fql_unavailable", "make_bc_actor", "make_fql_loss", "make_fql_policy", "make_iql_actor"]
 
 
 def _bounds(spec: TensorSpec, action_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,3 +141,110 @@ def make_iql_actor(obs_dim: int, action_dim: int, spec: Bounded, *, hidden_dim: 
         distribution_kwargs={"low": low, "high": high, "tanh_loc": False},
         default_interaction_type=ExplorationType.RANDOM,
     )
+
+
+def fql_unavailable() -> str | None:
+    """Why TorchRL's ``FQLLoss`` cannot be used with the installed torchrl, or ``None`` if it can.
+
+    ``FQLLoss``, ``FlowMatchingPolicy`` and ``OneStepPolicy`` are new in torchrl 0.15; with 0.14 this says
+    which version to install.
+    """
+    try:
+        from torchrl.modules import FlowMatchingPolicy, OneStepPolicy  # noqa: F401
+        from torchrl.objectives import FQLLoss  # noqa: F401
+    except ImportError:
+        import torchrl
+
+        return (f"FQL needs torchrl>=0.15 (torchrl.objectives.FQLLoss is new in 0.15), but torchrl "
+                f"{torchrl.__version__} is installed: pip install 'torchrl>=0.15,<0.16'")
+    return None
+
+
+def make_fql_loss(obs_dim: int, action_dim: int, spec: Bounded, *, hidden_dim: int = 512, num_layers: int = 4,
+                  critic_hidden_dim: int = 512, critic_num_layers: int = 4, num_flow_steps: int = 10,
+                  alpha: float = 10.0, num_qvalue_nets: int = 2, q_aggregation: str = "mean",
+                  normalize_q_loss: bool = False, gamma: float = 0.99):
+    """Flow Q-learning (FQL, Park, Li and Levine 2025) as TorchRL's ``FQLLoss`` with its three networks.
+
+    - the behaviour flow: a :class:`~torchrl.modules.FlowMatchingPolicy` whose velocity network is a
+      ``num_layers`` x ``hidden_dim`` GELU MLP on ``[observation, action, time]``, integrated with
+      ``num_flow_steps`` Euler steps (``loss.flow_policy``, trained by ``loss_flow``);
+    - the one-step policy: a :class:`~torchrl.modules.OneStepPolicy`, the same MLP on
+      ``[observation, noise]`` (``loss.actor_network``, trained by ``loss_actor``: ``alpha`` x the distance to
+      the flow's action for the same noise, minus the mean Q);
+    - ``num_qvalue_nets`` critics, each this package's :func:`~torchrl_cdp.modules.make_qvalue_network`
+      (``critic_num_layers`` x ``critic_hidden_dim`` LayerNorm + Mish; FQL's are LayerNorm + GELU), with
+      target copies for :class:`~torchrl.objectives.SoftUpdate` (``loss_qvalue``: TD(0) with discount
+      ``gamma`` on the one-step policy's next action, the targets aggregated by ``q_aggregation``).
+
+    The defaults are the FQL paper's (4 x 512 networks, 10 flow steps, two critics, mean aggregation,
+    ``alpha`` 10 as on D4RL AntMaze; ``alpha`` is tuned per domain). The loss reads ``observation``,
+    ``action`` and ``("next", observation | reward | done | terminated)``, the offline replay buffer's
+    keys, and returns ``loss_flow``, ``loss_actor`` and ``loss_qvalue`` (to be summed and back-propagated;
+    train them with constant learning rates, as FQL) besides per-sample ``distillation_loss``, ``q_loss``
+    and ``target_value``. FQL acts in ``[-1, 1]`` (``FQLLoss`` clamps the one-step action there), so
+    ``spec`` must have those bounds. Raises ``ImportError`` with torchrl < 0.15 (:func:`fql_unavailable`).
+
+    Example (torchrl >= 0.15)::
+
+        loss = make_fql_loss(obs_dim, action_dim, env.action_spec_unbatched)
+        target_updater = SoftUpdate(loss, tau=0.005)
+        out = loss(batch)  # a replay-buffer sample
+        (out["loss_flow"] + out["loss_actor"] + out["loss_qvalue"]).backward()
+        policy = make_fql_policy(loss)  # evaluate_policy(policy, env, ...)
+    """
+    problem = fql_unavailable()
+    if problem is not None:
+        raise ImportError(problem)
+    from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
+    from torchrl.objectives import FQLLoss
+
+    _check_sizes(obs_dim, action_dim, hidden_dim, num_layers)
+    for name, value in (("critic_hidden_dim", critic_hidden_dim), ("critic_num_layers", critic_num_layers),
+                        ("num_flow_steps", num_flow_steps), ("num_qvalue_nets", num_qvalue_nets)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    if not alpha >= 0:
+        raise ValueError(f"alpha (the distillation weight) must be >= 0, got {alpha}")
+    if not 0 <= gamma <= 1:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+    low, high = _bounds(spec, action_dim)
+    if not bool((low == -1).all() and (high == 1).all()):
+        raise ValueError(f"FQL acts in [-1, 1] (FQLLoss clamps its actions there), but spec has low={low.tolist()}, "
+                         f"high={high.tolist()}: rescale the env's actions to [-1, 1]")
+
+    def mlp(in_features):
+        return MLP(in_features=in_features, out_features=action_dim, num_cells=[hidden_dim] * num_layers,
+                   activation_class=nn.GELU)
+
+    flow = FlowMatchingPolicy(mlp(obs_dim + action_dim + 1), action_dim, num_flow_steps)
+    actor = OneStepPolicy(mlp(obs_dim + action_dim), action_dim)
+    qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=critic_hidden_dim, num_layers=critic_num_layers)
+    # q_aggregation is checked by FQLLoss ("mean" or "min")
+    loss = FQLLoss(flow, actor, qvalue, num_qvalue_nets=num_qvalue_nets, alpha=float(alpha),
+                   q_aggregation=q_aggregation, normalize_q_loss=bool(normalize_q_loss))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=float(gamma))
+    return loss
+
+
+def make_fql_policy(loss) -> TensorDictModule:
+    """The evaluation policy of an ``FQLLoss``: its one-step policy, reading ``"observation"`` and writing
+    ``"action"`` from fresh ``N(0, I)`` noise, as FQL acts.
+
+    It is ``loss.actor_network`` itself, whose parameters are the very tensors the loss trains (TorchRL's
+    functional copy holds none), so the policy follows training and a loaded checkpoint without copying.
+    The noise is drawn under every exploration type; :func:`torchrl_cdp.envs.evaluate_policy` runs it
+    with either.
+    """
+    problem = fql_unavailable()
+    if problem is not None:
+        raise ImportError(problem)
+    from torchrl.modules import OneStepPolicy
+    from torchrl.objectives import FQLLoss
+
+    if not isinstance(loss, FQLLoss):
+        raise TypeError(f"loss must be a torchrl.objectives.FQLLoss (see make_fql_loss), got {type(loss).__name__}")
+    if not isinstance(loss.actor_network, OneStepPolicy):
+        raise TypeError(f"loss.actor_network must be a torchrl.modules.OneStepPolicy, got "
+                        f"{type(loss.actor_network).__name__} (observation encoders are not supported here)")
+    return loss.actor_network
