@@ -124,6 +124,8 @@ class IDQLLoss(IQLLoss):
             priority: where the TD error is written. Defaults to ``"td_error"``.
             state_action_value: the Q network's output. Defaults to ``"state_action_value"``.
             reward / done / terminated: read under ``"next"`` by the value estimator.
+            priority_weight: per-sample weights of a prioritized buffer, which torchrl >= 0.15's IQL
+                critic and value losses read when present. Defaults to ``"priority_weight"``.
         """
 
         value: NestedKey = "state_value"
@@ -133,6 +135,7 @@ class IDQLLoss(IQLLoss):
         reward: NestedKey = "reward"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
+        priority_weight: NestedKey = "priority_weight"  # torchrl 0.15's IQLLoss looks it up
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
