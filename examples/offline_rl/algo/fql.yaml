@@ -10,9 +10,10 @@ algo:
 loss:
   contraction_coef: 0.0
 fql:
-  hidden_dim: 512           # flow velocity and one-step networks: num_layers x hidden_dim GELU MLPs (FQL: 4 x 512)
+  hidden_dim: 256           # flow velocity and one-step networks: num_layers x hidden_dim GELU MLPs. FQL: 4 x 512;
+                            # halved for the 2-core demo (as network.hidden_dim): 512 makes a step about 2.5x slower
   num_layers: 4
-  critic_hidden_dim: 512    # each critic: make_qvalue_network, LayerNorm + Mish (FQL: 4 x 512, LayerNorm + GELU)
+  critic_hidden_dim: 256    # each critic: make_qvalue_network, LayerNorm + Mish (FQL: 4 x 512, LayerNorm + GELU)
   critic_num_layers: 4
   num_qvalue_nets: 2
   flow_steps: 10            # Euler steps of the flow (FQL: 10)
