@@ -4,6 +4,7 @@ torchrl 0.14 the builder names the version it needs."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -21,6 +22,7 @@ from torchrl_cdp.data import (
 from torchrl_cdp.envs import evaluate_policy, make_eval_env
 from torchrl_cdp.modules.offline_baselines import fql_unavailable, make_fql_loss, make_fql_policy
 
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "offline_rl"
 NO_FQL = fql_unavailable()
 needs_fql = pytest.mark.skipif(NO_FQL is not None, reason=str(NO_FQL))
 SMALL = {"hidden_dim": 32, "num_layers": 2, "critic_hidden_dim": 32, "critic_num_layers": 2}
@@ -145,3 +147,26 @@ def test_one_step_policy_is_evaluated_in_pointmaze(pointmaze):
     assert math.isfinite(result["return_mean"]) and 0.0 <= result["success_rate"] <= 1.0
     td = policy(TensorDict({"observation": transitions["observation"][:5]}, [5]))
     assert td["action"].shape == (5, 2) and bool(td["action"].abs().max() <= 1)
+
+
+def test_algo_fql_config_has_fqls_settings_and_builds():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(EXAMPLE), version_base="1.3"):
+        cfg = compose("config", overrides=["algo=fql"])
+    assert cfg.algo.name == "fql" and float(cfg.loss.contraction_coef) == 0.0
+    fql = cfg.fql
+    assert (fql.flow_steps, fql.alpha, fql.num_qvalue_nets, fql.q_aggregation) == (10, 10.0, 2, "mean")
+    assert fql.normalize_q_loss is False and fql.num_layers == fql.critic_num_layers == 4
+    # what FQL shares with the other rows: batch 256, discount 0.99, target rate 0.005
+    assert (cfg.replay_buffer.batch_size, cfg.loss.gamma, cfg.loss.ema_decay) == (256, 0.99, 0.995)
+    kwargs = dict(hidden_dim=fql.hidden_dim, num_layers=fql.num_layers, critic_hidden_dim=fql.critic_hidden_dim,
+                  critic_num_layers=fql.critic_num_layers, num_flow_steps=fql.flow_steps, alpha=fql.alpha,
+                  num_qvalue_nets=fql.num_qvalue_nets, q_aggregation=fql.q_aggregation,
+                  normalize_q_loss=fql.normalize_q_loss, gamma=cfg.loss.gamma)
+    if NO_FQL is not None:
+        with pytest.raises(ImportError, match=r"torchrl>=0\.15"):
+            make_fql_loss(4, 2, _spec(), **kwargs)
+        return
+    loss = make_fql_loss(4, 2, _spec(), **kwargs)
+    assert loss.flow_policy.module.num_steps == fql.flow_steps and loss.alpha == fql.alpha
