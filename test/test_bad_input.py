@@ -29,7 +29,7 @@ from torchrl.data import Bounded
 from torchrl_cdp import ContractiveDiffusionActor, DBCLoss, EDPLoss, EMA, QSelectionActor, make_qvalue_network
 from torchrl_cdp.checkpoint import CheckpointError, CheckpointManager, load_checkpoint, load_state_into, \
     save_checkpoint, state_of
-from torchrl_cdp.contraction import batched_jacobian, contraction_penalty, penalty_times
+from torchrl_cdp.contraction import STEP_MAP_TYPES, ContractionConfig, batched_jacobian, contraction_penalty, penalty_times
 from torchrl_cdp.data import (ObservationNormStats, add_action_noise, load_d4rl_replay_buffer, load_d4rl_transitions,
                               load_minari_replay_buffer, load_minari_transitions, make_offline_replay_buffer,
                               normalize_observations, prepare_transitions, reward_family, scale_rewards,
@@ -453,6 +453,16 @@ def test_ema_range(kwargs, match):
 SCHED = make_schedule("linear")
 
 
+def _step(contraction_type, t):
+    """A DDIM step's coefficients for the step-map penalties (which bound the sampler's own steps)."""
+    if contraction_type not in STEP_MAP_TYPES:
+        return {}
+    from torchrl_cdp.diffusion import step_map_coefficients
+
+    a, b = step_map_coefficients(SCHED, t, 0.7 * t)
+    return {"step_a": a, "step_b": b}
+
+
 def _eps_net():
     torch.manual_seed(2)
     return nn.Sequential(nn.Linear(ACT, 8), nn.Tanh(), nn.Linear(8, ACT))
@@ -469,7 +479,7 @@ def test_contraction_shape(case):
             contraction_penalty(net, torch.randn(8, 2, ACT), t, SCHED)
     elif case == "t length":
         with pytest.raises(ValueError, match=r"t must hold one time or one per sample \(8\), got shape \(3,\)"):
-            contraction_penalty(net, torch.randn(8, ACT), torch.rand(3), SCHED, contraction_type="frobenius")
+            contraction_penalty(net, torch.randn(8, ACT), torch.rand(3), SCHED, ContractionConfig(type="frobenius"))
     else:
         with pytest.raises(ValueError, match=r"x must be a batch of vectors \[B, d\], got shape \(2,\)"):
             batched_jacobian(net, torch.randn(ACT))
@@ -478,15 +488,15 @@ def test_contraction_shape(case):
 @pytest.mark.parametrize("case", ["contraction_type", "estimator", "jacobian mode", "DBCLoss"])
 def test_contraction_key(case):
     x, t = torch.randn(4, ACT), torch.rand(4) * 0.9 + 0.05
-    with pytest.raises(ValueError, match=r"unknown contraction_type|unknown contraction estimator|mode must be"):
+    with pytest.raises(ValueError, match=r"unknown contraction type|unknown contraction estimator|mode must be"):
         if case == "contraction_type":
-            contraction_penalty(_eps_net(), x, t, SCHED, contraction_type="spectral")
+            contraction_penalty(_eps_net(), x, t, SCHED, ContractionConfig(type="spectral"))
         elif case == "estimator":
-            contraction_penalty(_eps_net(), x, t, SCHED, estimator="approx")
+            contraction_penalty(_eps_net(), x, t, SCHED, ContractionConfig(estimator="approx"))
         elif case == "jacobian mode":
             batched_jacobian(_eps_net(), x, mode="central")
         else:
-            DBCLoss(_actor(), contraction_coef=1.0, contraction_type="spectral")
+            DBCLoss(_actor(), contraction=dict(coef=1.0, type="spectral"))
 
 
 @pytest.mark.parametrize("case", ["penalty", "jacobian"])
@@ -510,7 +520,8 @@ def test_contraction_nan(case, contraction_type):
         x[0] = NAN
     else:
         t[0] = NAN
-    loss, lam = contraction_penalty(_eps_net(), x, t, SCHED, contraction_type=contraction_type)
+    loss, lam = contraction_penalty(_eps_net(), x, t, SCHED, ContractionConfig(type=contraction_type),
+                                    **_step(contraction_type, t))
     assert torch.isnan(loss[0]) and torch.isfinite(loss[1:]).all()  # propagated per sample, not checked
 
 
@@ -521,24 +532,25 @@ def test_contraction_range(case):
     kwargs = {"threshold -1": dict(threshold=-1.0), "threshold nan": dict(threshold=NAN),
               "num_power_iterations 0": dict(num_power_iterations=0), "num_probes 0": dict(num_probes=0)}
     if case in kwargs:
-        with pytest.raises(ValueError, match=r"contraction_threshold must be >= 0|num_power_iterations must be >= 1|"
+        with pytest.raises(ValueError, match=r"contraction threshold must be >= 0|num_power_iterations must be >= 1|"
                                              r"num_probes must be >= 1"):
-            contraction_penalty(_eps_net(), x, t, SCHED, **kwargs[case])
+            contraction_penalty(_eps_net(), x, t, SCHED, ContractionConfig(**kwargs[case]))
     elif case == "time_fraction 0":
-        with pytest.raises(ValueError, match=r"contraction_time_fraction must be in \(0, 1\], got 0.0"):
+        with pytest.raises(ValueError, match=r"contraction time_fraction must be in \(0, 1\], got 0.0"):
             penalty_times(t, 0.0, SCHED.t_eps)
     elif case == "contraction_coef -1":
-        with pytest.raises(ValueError, match="contraction_coef must be >= 0, got -1.0"):
-            DBCLoss(_actor(), contraction_coef=-1.0)
+        with pytest.raises(ValueError, match="contraction coef must be >= 0, got -1.0"):
+            DBCLoss(_actor(), contraction=dict(coef=-1.0))
     else:  # not checked (it would synchronise): t = 0 is outside (0, 1] and gives NaN
-        loss, _ = contraction_penalty(_eps_net(), x, torch.zeros(4), SCHED)
+        loss, _ = contraction_penalty(_eps_net(), x, torch.zeros(4), SCHED, ContractionConfig(type="step_map"),
+                                      **_step("step_map", torch.zeros(4)))
         assert torch.isnan(loss).all()
 
 
 @pytest.mark.parametrize("contraction_type", ["step_map", "frobenius", "eigen", "rayleigh_x0"])
 def test_contraction_empty(contraction_type):
     loss, lam = contraction_penalty(_eps_net(), torch.zeros(0, ACT), torch.zeros(0), SCHED,
-                                    contraction_type=contraction_type)
+                                    ContractionConfig(type=contraction_type), **_step(contraction_type, torch.zeros(0)))
     assert loss.shape == (0,) and lam.shape == (0,)
 
 

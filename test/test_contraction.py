@@ -8,12 +8,13 @@ from torch import nn
 from torchrl_cdp import ContractiveDiffusionActor
 from torchrl_cdp.contraction import (
     CONTRACTION_TYPES,
+    STEP_MAP_TYPES,
+    ContractionConfig,
     DEFAULT_CONTRACTION_TYPE,
     ESTIMATORS,
     action_spread,
     actor_sensitivity,
     batched_jacobian,
-    check_contraction_args,
     contraction_penalty,
     eigen_hinge,
     finite_difference_sensitivity,
@@ -29,7 +30,6 @@ from torchrl_cdp.contraction import (
     rayleigh_quotient,
     sampler_sensitivity,
     shifted_frobenius,
-    solver_next_time,
     step_map_hinge,
     sym_matvec,
     symmetrize,
@@ -41,6 +41,18 @@ from torchrl_cdp.diffusion import make_schedule, step_map_coefficients
 
 
 F64 = torch.float64
+
+
+def _step_ab(sched, t):
+    """Coefficients of a DDIM step from t to 0.7 t, standing for the sampler's step (step-map penalties)."""
+    return step_map_coefficients(sched, t, 0.7 * t)
+
+
+def _step_kw(contraction_type, sched, t):
+    if contraction_type not in STEP_MAP_TYPES:
+        return {}
+    a, b = _step_ab(sched, t)
+    return {"step_a": a, "step_b": b}
 
 
 def mlp(d_in, d_out, hidden=16, seed=0, gain=1.0):
@@ -253,7 +265,7 @@ def _linear_setup(name="linear", batch=6):
     return sched, x, t, lambda a: SCALE * a @ A_MAT.T
 
 
-def _closed_forms(sched, t, beta, num_solver_steps=15):
+def _closed_forms(sched, t, beta):
     """Expected (loss, lambda) per contraction type for J_eps = SCALE * A."""
     eye = torch.eye(3, dtype=F64)
     alpha, sigma = sched.alpha(t)[:, None, None], sched.sigma(t)[:, None, None]
@@ -262,8 +274,9 @@ def _closed_forms(sched, t, beta, num_solver_steps=15):
     x0_sym = symmetrize((eye - sigma * j_eps) / alpha)
     lam_eps = torch.linalg.eigvalsh(eps_sym)[:, -1]
     lam_x0 = torch.linalg.eigvalsh(x0_sym)[:, -1]
-    a, b = step_map_coefficients(sched, t, solver_next_time(sched, t, num_solver_steps))
+    a, b = _step_ab(sched, t)
     lam_step = torch.linalg.eigvalsh(a[:, None, None] * eye + b[:, None, None] * x0_sym)[:, -1]
+    sigma_step = torch.linalg.matrix_norm(a[:, None, None] * eye + b[:, None, None] * (eye - sigma * j_eps) / alpha, ord=2)
     ode_bound = -sched.f(t) / sched.h(t)
     return {
         "frobenius": (torch.linalg.matrix_norm(eps_sym + beta * eye), lam_eps),
@@ -272,6 +285,8 @@ def _closed_forms(sched, t, beta, num_solver_steps=15):
         "frobenius_x0": ((x0_sym + beta * eye).pow(2).mean((-1, -2)), lam_x0),
         "rayleigh_x0": (lam_x0, lam_x0),
         "step_map": (torch.relu(lam_step - (1 - beta)), lam_step),
+        "step_norm": (torch.relu(sigma_step - (1 - beta)), sigma_step),
+        "chain": (torch.relu(torch.log(sigma_step) - math.log(1 - beta)), sigma_step),
     }
 
 
@@ -281,8 +296,9 @@ def test_contraction_penalty_exact_closed_form(name, contraction_type):
     sched, x, t, eps_fn = _linear_setup(name)
     beta = 0.1
     torch.manual_seed(0)
-    loss, lam = contraction_penalty(eps_fn, x, t, sched, contraction_type=contraction_type, threshold=beta,
-                                    estimator="exact", num_power_iterations=60)
+    loss, lam = contraction_penalty(eps_fn, x, t, sched,
+                                    ContractionConfig(type=contraction_type, threshold=beta, estimator="exact", num_power_iterations=60),
+                                    **_step_kw(contraction_type, sched, t))
     exp_loss, exp_lam = _closed_forms(sched, t, beta)[contraction_type]
     assert loss.shape == (6,) and lam.shape == (6,)
     torch.testing.assert_close(loss, exp_loss, rtol=1e-6, atol=1e-8)
@@ -290,13 +306,14 @@ def test_contraction_penalty_exact_closed_form(name, contraction_type):
     assert not lam.requires_grad
 
 
-@pytest.mark.parametrize("contraction_type", ["eigen", "eigen_exact", "rayleigh_x0", "step_map"])
+@pytest.mark.parametrize("contraction_type", ["eigen", "eigen_exact", "rayleigh_x0", "step_map", "step_norm", "chain"])
 def test_contraction_penalty_matrix_free_closed_form(contraction_type):
     # power-iteration estimators are deterministic in the limit of many iterations
     sched, x, t, eps_fn = _linear_setup()
     torch.manual_seed(0)
-    loss, lam = contraction_penalty(eps_fn, x, t, sched, contraction_type=contraction_type, threshold=0.1,
-                                    estimator="matrix_free", num_power_iterations=60)
+    loss, lam = contraction_penalty(eps_fn, x, t, sched,
+                                    ContractionConfig(type=contraction_type, threshold=0.1, estimator="matrix_free", num_power_iterations=60),
+                                    **_step_kw(contraction_type, sched, t))
     exp_loss, exp_lam = _closed_forms(sched, t, 0.1)[contraction_type]
     torch.testing.assert_close(loss, exp_loss, rtol=1e-6, atol=1e-7)
     torch.testing.assert_close(lam, exp_lam, rtol=1e-6, atol=1e-7)
@@ -313,14 +330,17 @@ def test_matrix_free_frobenius_vanishes_at_minus_beta(contraction_type):
         c = ((1 + beta * sched.alpha(t)) / sched.sigma(t))[:, None]
         eps_fn = lambda a: c * a  # noqa: E731
     torch.manual_seed(0)
-    loss, _ = contraction_penalty(eps_fn, x, t, sched, contraction_type=contraction_type, threshold=beta,
-                                  estimator="matrix_free", num_probes=3)
-    exact, _ = contraction_penalty(eps_fn, x, t, sched, contraction_type=contraction_type, threshold=beta,
-                                   estimator="exact")
+    loss, _ = contraction_penalty(eps_fn, x, t, sched,
+                                  ContractionConfig(type=contraction_type, threshold=beta, estimator="matrix_free", num_probes=3),
+                                  **_step_kw(contraction_type, sched, t))
+    exact, _ = contraction_penalty(eps_fn, x, t, sched,
+                                   ContractionConfig(type=contraction_type, threshold=beta, estimator="exact"),
+                                   **_step_kw(contraction_type, sched, t))
     torch.testing.assert_close(exact, torch.zeros(6, dtype=F64), rtol=0, atol=1e-12)
     torch.testing.assert_close(loss, torch.zeros(6, dtype=F64), rtol=0, atol=1e-5)
-    flipped, _ = contraction_penalty(eps_fn, x, t, sched, contraction_type=contraction_type, threshold=-beta + 0.3,
-                                     estimator="matrix_free")
+    flipped, _ = contraction_penalty(eps_fn, x, t, sched,
+                                     ContractionConfig(type=contraction_type, threshold=-beta + 0.3, estimator="matrix_free"),
+                                     **_step_kw(contraction_type, sched, t))
     assert (flipped > 1e-3).all()
 
 
@@ -335,7 +355,7 @@ def test_eigen_hinge_bound_is_sigma():
 def test_contraction_penalty_isotropic_example():
     sched = make_schedule("linear")
     a, t = torch.randn(8, 2, generator=torch.Generator().manual_seed(0)), torch.full((8,), 0.5)
-    loss, lam = contraction_penalty(lambda x: 0.5 * x, a, t, sched, contraction_type="frobenius", threshold=0.1)
+    loss, lam = contraction_penalty(lambda x: 0.5 * x, a, t, sched, ContractionConfig(type="frobenius", threshold=0.1))
     torch.testing.assert_close(loss, torch.full((8,), 0.6 * 2 ** 0.5))
     torch.testing.assert_close(lam, torch.full((8,), 0.5))
 
@@ -348,10 +368,13 @@ def test_step_map_matrix_free_with_dominant_negative_eigenvalue():
     eig_eps = torch.diag(torch.tensor([-3.0, 0.0, 40.0], dtype=F64))
     eps_fn = lambda a: a @ eig_eps.T  # noqa: E731
     x = torch.randn(4, 3, generator=torch.Generator().manual_seed(0), dtype=F64)
-    exact_loss, exact_lam = contraction_penalty(eps_fn, x, t, sched, contraction_type="step_map", estimator="exact")
+    exact_loss, exact_lam = contraction_penalty(eps_fn, x, t, sched,
+                                                ContractionConfig(type="step_map", estimator="exact"),
+                                                **_step_kw("step_map", sched, t))
     torch.manual_seed(0)
-    mf_loss, mf_lam = contraction_penalty(eps_fn, x, t, sched, contraction_type="step_map",
-                                          estimator="matrix_free", num_power_iterations=200)
+    mf_loss, mf_lam = contraction_penalty(eps_fn, x, t, sched,
+                                          ContractionConfig(type="step_map", estimator="matrix_free", num_power_iterations=200),
+                                          **_step_kw("step_map", sched, t))
     assert (exact_loss > 1.0).all()
     torch.testing.assert_close(mf_lam, exact_lam, rtol=1e-3, atol=1e-3)
     torch.testing.assert_close(mf_loss, exact_loss, rtol=1e-3, atol=1e-3)
@@ -365,9 +388,9 @@ def test_auto_estimator_switches_at_dimension_16():
         m = torch.randn(d, d, generator=torch.Generator().manual_seed(1), dtype=F64) / d
         eps_fn = lambda a, m=m: a @ m.T  # noqa: E731
         torch.manual_seed(0)
-        l1, _ = contraction_penalty(eps_fn, x, t, sched, contraction_type="frobenius", estimator="auto")
+        l1, _ = contraction_penalty(eps_fn, x, t, sched, ContractionConfig(type="frobenius", estimator="auto"))
         torch.manual_seed(1)
-        l2, _ = contraction_penalty(eps_fn, x, t, sched, contraction_type="frobenius", estimator="auto")
+        l2, _ = contraction_penalty(eps_fn, x, t, sched, ContractionConfig(type="frobenius", estimator="auto"))
         assert torch.equal(l1, l2) == deterministic
 
 
@@ -378,10 +401,10 @@ def test_matrix_free_frobenius_x0_unbiased(d):
     reps = 3000
     x1 = torch.randn(1, d, generator=torch.Generator().manual_seed(0), dtype=F64)
     x, t = x1.repeat(reps, 1), torch.full((reps,), 0.2, dtype=F64)
-    exact, _ = contraction_penalty(net, x[:1], t[:1], sched, contraction_type="frobenius_x0", estimator="exact")
+    exact, _ = contraction_penalty(net, x[:1], t[:1], sched, ContractionConfig(type="frobenius_x0", estimator="exact"))
     torch.manual_seed(0)
     with torch.no_grad():
-        est, _ = contraction_penalty(net, x, t, sched, contraction_type="frobenius_x0", estimator="matrix_free")
+        est, _ = contraction_penalty(net, x, t, sched, ContractionConfig(type="frobenius_x0", estimator="matrix_free"))
     se = est.std() / math.sqrt(reps)
     assert abs(est.mean() - exact[0]) < 4 * se, (est.mean(), exact, se)
     assert se < 0.05 * exact[0]
@@ -396,10 +419,10 @@ def test_matrix_free_frobenius_square_unbiased(d):
     reps = 3000
     x1 = torch.randn(1, d, generator=torch.Generator().manual_seed(1), dtype=F64)
     x, t = x1.repeat(reps, 1), torch.full((reps,), 0.6, dtype=F64)
-    exact, _ = contraction_penalty(net, x[:1], t[:1], sched, contraction_type="frobenius", estimator="exact")
+    exact, _ = contraction_penalty(net, x[:1], t[:1], sched, ContractionConfig(type="frobenius", estimator="exact"))
     torch.manual_seed(0)
     with torch.no_grad():
-        est, _ = contraction_penalty(net, x, t, sched, contraction_type="frobenius", estimator="matrix_free")
+        est, _ = contraction_penalty(net, x, t, sched, ContractionConfig(type="frobenius", estimator="matrix_free"))
     sq = est.pow(2)
     se = sq.std() / math.sqrt(reps)
     assert abs(sq.mean() - exact[0] ** 2) < 4 * se, (sq.mean(), exact[0] ** 2, se)
@@ -415,8 +438,9 @@ def test_penalty_gradients_reach_parameters(contraction_type, estimator):
     x = torch.randn(8, 3, generator=gen, dtype=F64)
     t = torch.rand(8, generator=gen, dtype=F64) * 0.9 + 0.05
     torch.manual_seed(0)
-    loss, lam = contraction_penalty(net, x, t, sched, contraction_type=contraction_type, estimator=estimator,
-                                    threshold=0.1)
+    loss, lam = contraction_penalty(net, x, t, sched,
+                                    ContractionConfig(type=contraction_type, estimator=estimator, threshold=0.1),
+                                    **_step_kw(contraction_type, sched, t))
     assert torch.isfinite(loss).all() and torch.isfinite(lam).all()
     loss.sum().backward()
     grads = [net[0].weight.grad, net[0].bias.grad, net[2].weight.grad]
@@ -433,7 +457,7 @@ def test_inactive_hinge_has_zero_gradient():
     net = mlp(3, 3, seed=0, gain=0.01)  # J_eps ~ 0 < sigma_t - beta: the eigen hinge sits at -beta
     x = torch.randn(4, 3, generator=torch.Generator().manual_seed(0), dtype=F64)
     t = torch.full((4,), 0.8, dtype=F64)
-    loss, _ = contraction_penalty(net, x, t, sched, contraction_type="eigen_exact", threshold=0.1)
+    loss, _ = contraction_penalty(net, x, t, sched, ContractionConfig(type="eigen_exact", threshold=0.1))
     torch.testing.assert_close(loss, torch.full((4,), -0.1, dtype=F64))
     loss.sum().backward()
     assert all(p.grad is None or p.grad.abs().max() == 0 for p in net.parameters())
@@ -442,18 +466,20 @@ def test_inactive_hinge_has_zero_gradient():
 def test_unknown_names_and_bad_arguments():
     sched = make_schedule("linear")
     x, t = torch.randn(2, 2), torch.full((2,), 0.5)
-    with pytest.raises(ValueError, match="unknown contraction_type 'spectral'.*'frobenius'.*'step_map'"):
-        contraction_penalty(lambda a: a, x, t, sched, contraction_type="spectral")
+    with pytest.raises(ValueError, match="unknown contraction type 'spectral'.*'frobenius'.*'step_map'"):
+        contraction_penalty(lambda a: a, x, t, sched, ContractionConfig(type="spectral"))
     with pytest.raises(ValueError, match="unknown contraction estimator 'lanczos'.*'auto'.*'matrix_free'"):
-        contraction_penalty(lambda a: a, x, t, sched, estimator="lanczos")
-    with pytest.raises(ValueError, match="contraction_threshold must be >= 0, got -0.1"):
-        check_contraction_args("eigen", -0.1, 3, "auto", 1)
-    with pytest.raises(ValueError, match="contraction_threshold"):
-        check_contraction_args("eigen", float("nan"), 3, "auto", 1)
+        contraction_penalty(lambda a: a, x, t, sched, ContractionConfig(estimator="lanczos"))
+    with pytest.raises(ValueError, match="contraction threshold must be >= 0, got -0.1"):
+        ContractionConfig(type="eigen", threshold=-0.1)
+    with pytest.raises(ValueError, match="contraction threshold"):
+        ContractionConfig(type="eigen", threshold=float("nan"))
     with pytest.raises(ValueError, match="num_power_iterations must be >= 1"):
-        check_contraction_args("eigen", 0.1, 0, "auto", 1)
+        ContractionConfig(type="eigen", num_power_iterations=0)
     with pytest.raises(ValueError, match="num_probes must be >= 1"):
-        check_contraction_args("frobenius", 0.1, 3, "matrix_free", 0)
+        ContractionConfig(type="frobenius", estimator="matrix_free", num_probes=0)
+    with pytest.raises(ValueError, match="needs their coefficients"):
+        contraction_penalty(lambda a: a, x, t, sched, ContractionConfig(type="step_map"))
     assert DEFAULT_CONTRACTION_TYPE in CONTRACTION_TYPES
     assert set(ESTIMATORS) == {"auto", "exact", "matrix_free"}
 
@@ -468,15 +494,8 @@ def test_penalty_times():
     assert (late.diff() > 0).all()
     torch.testing.assert_close(late.diff(), late.diff().mean().expand(100))  # uniform covering kept
     for bad in (0.0, -0.5, 1.5):
-        with pytest.raises(ValueError, match=f"contraction_time_fraction must be in \\(0, 1\\], got {bad}"):
+        with pytest.raises(ValueError, match=f"contraction time_fraction must be in \\(0, 1\\], got {bad}"):
             penalty_times(t, bad, t_eps)
-
-
-@pytest.mark.parametrize("name", ["linear", "cosine"])
-def test_solver_next_time_is_next_logsnr_grid_point(name):
-    sched = make_schedule(name)
-    ts = sched.time_grid(15, spacing="logsnr", dtype=F64)
-    torch.testing.assert_close(solver_next_time(sched, ts[:-1], 15), ts[1:], rtol=1e-6, atol=1e-8)
 
 
 # --- diagnostics --------------------------------------------------------------------------------

@@ -1,40 +1,52 @@
-"""objectives.common.contraction_term: the two-pass step_map hinge gives the one-pass result exactly."""
+"""objectives.common.contraction_term: where each penalty is taken, and the two-pass hinge gives the
+one-pass result exactly."""
 from __future__ import annotations
 
 import pytest
 import torch
 
-from torchrl_cdp import ContractiveDiffusionActor
-from torchrl_cdp.contraction.losses import contraction_penalty, penalty_times
-from torchrl_cdp.objectives.common import ContractionSettings, contraction_term
+from torchrl_cdp import ContractionConfig, ContractiveDiffusionActor
+from torchrl_cdp.objectives import common
+from torchrl_cdp.objectives.common import contraction_loss, contraction_term
+
+HINGES = ["step_map", "step_norm", "chain"]
 
 
-def _one_pass(actor, flat, noise, t, cond, settings):
-    tc = penalty_times(t, settings.time_fraction, actor.schedule.t_eps)
-    noisy, _ = actor.add_noise(flat, tc, noise)
-    return contraction_penalty(lambda a: actor.eps_from_condition(a, tc, cond), noisy, tc, actor.schedule,
-                               contraction_type="step_map", threshold=settings.threshold, estimator="exact",
-                               num_solver_steps=settings.num_solver_steps)
+def _one_pass(monkeypatch, *args):
+    with monkeypatch.context() as m:
+        m.setattr(common, "_HINGES", ())
+        return contraction_term(*args)
 
 
+def _inputs(n=64):
+    return torch.rand(n, 3) * 2 - 1, torch.randn(n, 3), torch.rand(n), torch.randn(n, 5)
+
+
+@pytest.mark.parametrize("contraction_type", HINGES)
 @pytest.mark.parametrize("prediction, expected", [("epsilon", "all"), ("sample", "some")])
-def test_two_pass_hinge_equals_one_pass_in_value_and_gradient(prediction, expected):
+def test_two_pass_hinge_equals_one_pass_in_value_and_gradient(monkeypatch, contraction_type, prediction, expected):
     torch.manual_seed(0)
     actor = ContractiveDiffusionActor(3, 5, num_steps=5, prediction=prediction, denoiser_kwargs={"hidden_dim": 32})
-    n = 64
-    flat, noise, t, cond = torch.rand(n, 3) * 2 - 1, torch.randn(n, 3), torch.rand(n), torch.randn(n, 5)
-    with torch.no_grad():  # a threshold that puts about half of the samples above the bound
-        _, lam = _one_pass(actor, flat, noise, t, cond, ContractionSettings(coef=1.0, contraction_type="step_map",
-                                                                             num_solver_steps=5))
-    # a freshly initialised epsilon network expands every step (lambda > 1: all samples violate); the
-    # sample network contracts, and beta = 1 - median(lambda) puts half of its samples above the bound
-    beta = min(max(float(1.0 - lam.median()), 0.0), 0.99)
-    settings = ContractionSettings(coef=1.0, contraction_type="step_map", threshold=beta,
-                                   num_solver_steps=5, estimator="exact")
+    flat, noise, t, cond = _inputs()
+    n = flat.shape[0]
+    config = ContractionConfig(coef=1.0, type=contraction_type, estimator="exact", threshold=0.0)
+    with torch.no_grad():
+        torch.manual_seed(1)
+        _, lam = _one_pass(monkeypatch, actor, flat, noise, t, cond, config)
+    # a freshly initialised epsilon network expands (all samples violate any bound below 1); the sample
+    # network contracts, and a threshold at the median norm puts about half of its samples above the bound
+    if contraction_type == "chain":  # lam is the product of the step norms, the bound (1 - beta)^m
+        m = actor.num_steps
+        beta = min(max(1.0 - float(lam.median()) ** (1 / m), 0.0), 0.99)
+    else:
+        beta = min(max(float(1.0 - lam.median()), 0.0), 0.99)
+    config = config.replace(threshold=beta)
     params = [p for p in actor.parameters() if p.requires_grad]
-    ref, lam_ref = _one_pass(actor, flat, noise, t, cond, settings)
+    torch.manual_seed(1)
+    ref, lam_ref = _one_pass(monkeypatch, actor, flat, noise, t, cond, config)
     grads_ref = torch.autograd.grad(ref.sum(), params, allow_unused=True, materialize_grads=True)
-    out, lam_out = contraction_term(actor, flat, noise, t, cond, settings)
+    torch.manual_seed(1)
+    out, lam_out = contraction_term(actor, flat, noise, t, cond, config)
     grads = torch.autograd.grad(out.sum(), params, allow_unused=True, materialize_grads=True)
     active = ref > 0
     assert (int(active.sum()) == n) if expected == "all" else (0 < int(active.sum()) < n)
@@ -48,8 +60,66 @@ def test_two_pass_hinge_equals_one_pass_in_value_and_gradient(prediction, expect
 def test_two_pass_hinge_with_no_violation_has_no_graph_to_parameters():
     torch.manual_seed(0)  # the sample-predicting network of the test above: lambda_max < 1 everywhere
     actor = ContractiveDiffusionActor(3, 5, num_steps=5, prediction="sample", denoiser_kwargs={"hidden_dim": 32})
-    settings = ContractionSettings(coef=1.0, contraction_type="step_map", threshold=0.0, num_solver_steps=5)
-    n = 64
-    out, lam = contraction_term(actor, torch.rand(n, 3) * 2 - 1, torch.randn(n, 3), torch.rand(n), torch.randn(n, 5),
-                                settings)
-    assert bool((lam < 1).all()) and torch.equal(out, torch.zeros(n)) and not out.requires_grad
+    out, lam = contraction_term(actor, *_inputs(), ContractionConfig(coef=1.0, type="step_map", threshold=0.0))
+    assert bool((lam < 1).all()) and torch.equal(out, torch.zeros(64)) and not out.requires_grad
+
+
+@pytest.mark.parametrize("solver, spacing", [("dpmsolver++_2m", "logsnr"), ("ddim", "uniform"), ("ddpm", "uniform"),
+                                             ("euler", "logsnr")])
+@pytest.mark.parametrize("contraction_type", ["step_map", "step_norm"])
+def test_step_map_penalties_sit_at_the_samplers_own_steps(contraction_type, solver, spacing):
+    """The step-map penalties are taken at the times of the actor's grid (its solver and spacing) with that
+    step's coefficients: the reported norm equals the one computed by hand from sampler_steps."""
+    torch.manual_seed(0)
+    actor = ContractiveDiffusionActor(3, 5, num_steps=6, solver=solver, time_spacing=spacing, num_extra_steps=2,
+                                      denoiser_kwargs={"hidden_dim": 16})
+    times, a, b = actor.sampler_steps()
+    config = ContractionConfig(coef=1.0, type=contraction_type, estimator="exact", time_fraction=0.3)
+    flat, noise, t, cond = _inputs(32)
+    torch.manual_seed(3)
+    _, lam = contraction_term(actor, flat, noise, t, cond, config)
+    keep = times <= actor.schedule.t_eps + 0.3 * (actor.schedule.t_max - actor.schedule.t_eps)
+    torch.manual_seed(3)
+    idx = torch.randint(int(keep.sum()), (32,))
+    tc, ac, bc = times[keep][idx], a[keep][idx], b[keep][idx]
+    noisy, _ = actor.add_noise(flat, tc, noise)
+    jac = torch.func.vmap(torch.func.jacrev(lambda x, s, c: actor.x0_from_condition(x[None], s[None], c[None])[0]))(
+        noisy, tc, cond)
+    m = ac[:, None, None] * torch.eye(3) + bc[:, None, None] * jac
+    expected = (torch.linalg.eigvalsh(0.5 * (m + m.transpose(-1, -2)))[:, -1] if contraction_type == "step_map"
+                else torch.linalg.matrix_norm(m, ord=2))
+    torch.testing.assert_close(lam, expected, atol=1e-5, rtol=1e-4)
+    assert bool((tc < 0.31).all()) and int(keep.sum()) >= 3  # the Diffusion-X steps at t_end are among them
+
+
+def test_chain_is_taken_on_the_samplers_trajectories():
+    """``chain`` reports, per trajectory from fresh noise, the product of the spectral norms of every step's
+    Jacobian at the states the sampler visits; computed here from sampler_states by hand."""
+    torch.manual_seed(0)
+    actor = ContractiveDiffusionActor(2, 5, num_steps=4, prediction="sample", num_extra_steps=1,
+                                      denoiser_kwargs={"hidden_dim": 16})
+    flat, noise, t, cond = _inputs(8)
+    flat, noise = flat[:, :2], noise[:, :2]
+    config = ContractionConfig(coef=1.0, type="chain", estimator="exact", batch_size=5)
+    torch.manual_seed(4)
+    loss, lam = contraction_term(actor, flat, noise, t, cond, config)
+    torch.manual_seed(4)
+    states = actor.sampler_states(cond[:5], torch.randn_like(flat[:5]))  # [m, 5, 2]
+    times, a, b = actor.sampler_steps()
+    assert states.shape == (5, 5, 2) and times.shape == (5,)
+    prod = torch.ones(5)
+    for i in range(times.shape[0]):
+        jac = torch.func.vmap(torch.func.jacrev(
+            lambda x, c: actor.x0_from_condition(x[None], times[i].expand(1), c[None])[0]))(states[i], cond[:5])
+        prod = prod * torch.linalg.matrix_norm(a[i] * torch.eye(2) + b[i] * jac, ord=2)
+    torch.testing.assert_close(lam, prod, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(loss, torch.relu(torch.log(prod) / 5 - torch.log1p(torch.tensor(-0.1))),
+                               atol=1e-5, rtol=1e-4)
+
+
+def test_contraction_loss_without_coef_computes_nothing(monkeypatch):
+    calls = []
+    monkeypatch.setattr(common, "contraction_term", lambda *a: calls.append(a))
+    actor = ContractiveDiffusionActor(3, 5, num_steps=3)
+    loss, lam, violation = contraction_loss(actor, ContractionConfig(), *_inputs(4))
+    assert calls == [] and float(loss) == 0 and torch.isnan(lam) and torch.isnan(violation)

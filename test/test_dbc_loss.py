@@ -45,7 +45,7 @@ def plain_diffusion_loss(actor, td, seed):
 # --- contract --------------------------------------------------------------------------------
 
 def test_output_keys_and_values():
-    loss_fn = DBCLoss(make_actor(), contraction_coef=0.5)
+    loss_fn = DBCLoss(make_actor(), contraction=dict(coef=0.5))
     out = loss_fn(batch())
     assert sorted(out.keys()) == sorted(OUT_KEYS)
     assert loss_fn.out_keys == OUT_KEYS
@@ -77,7 +77,7 @@ def test_set_keys_renames_what_is_read():
 
 
 def test_dispatch_with_keyword_tensors():
-    loss_fn = DBCLoss(make_actor(), contraction_coef=1.0)
+    loss_fn = DBCLoss(make_actor(), contraction=dict(coef=1.0))
     td = batch()
     torch.manual_seed(3)
     out = loss_fn(observation=td["observation"], action=td["action"])
@@ -96,7 +96,7 @@ def test_dispatch_with_keyword_tensors():
 @pytest.mark.parametrize("coef", [0.0, 1.0])
 def test_gradients_reach_every_actor_parameter_and_nothing_else(coef):
     actor = make_actor()
-    loss_fn = DBCLoss(actor, contraction_coef=coef, contraction_type="frobenius_x0")
+    loss_fn = DBCLoss(actor, contraction=dict(coef=coef, type="frobenius_x0"))
     loss_params = list(loss_fn.parameters())
     actor_params = list(actor.parameters())
     # the loss holds exactly the actor's parameters (shared, not copies)
@@ -115,7 +115,7 @@ def test_gradients_reach_every_actor_parameter_and_nothing_else(coef):
 
 def test_contraction_gradient_flows_from_the_contraction_term_alone():
     actor = make_actor()
-    loss_fn = DBCLoss(actor, contraction_coef=1.0, contraction_type="frobenius")
+    loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, type="frobenius"))
     out = loss_fn(batch())
     out["loss_contraction"].backward()
     grads = [p.grad for p in actor.denoiser.mlp.parameters()]
@@ -128,14 +128,14 @@ def test_coef_zero_equals_plain_diffusion_loss():
     actor = make_actor()
     td = batch()
     torch.manual_seed(7)
-    out = DBCLoss(actor, contraction_coef=0.0)(td)
+    out = DBCLoss(actor, contraction=dict(coef=0.0))(td)
     expected = plain_diffusion_loss(actor, td, seed=7).mean()
     torch.testing.assert_close(out["loss_diffusion"], expected)
     assert out["loss_contraction"] == 0
     assert torch.isnan(out["lambda_max"]) and torch.isnan(out["contraction_violation"])
     # a positive coefficient leaves the diffusion term unchanged (same draws) and adds a term
     torch.manual_seed(7)
-    out_c = DBCLoss(actor, contraction_coef=1.0, contraction_type="frobenius")(td)
+    out_c = DBCLoss(actor, contraction=dict(coef=1.0, type="frobenius"))(td)
     torch.testing.assert_close(out_c["loss_diffusion"], expected)
     assert out_c["loss_contraction"] > 0
 
@@ -147,9 +147,9 @@ def test_coef_zero_computes_no_jacobian(monkeypatch):
     monkeypatch.setattr(common, "contraction_term", boom)  # DBCLoss calls it through common
     monkeypatch.setattr(common, "contraction_penalty", boom)
     td = batch()
-    DBCLoss(make_actor(), contraction_coef=0.0)(td)  # must not raise
+    DBCLoss(make_actor(), contraction=dict(coef=0.0))(td)  # must not raise
     with pytest.raises(AssertionError, match="contraction computed"):
-        DBCLoss(make_actor(), contraction_coef=0.1)(td)  # the patch is live
+        DBCLoss(make_actor(), contraction=dict(coef=0.1))(td)  # the patch is live
 
 
 def test_coef_scales_contraction_term():
@@ -158,7 +158,7 @@ def test_coef_scales_contraction_term():
     outs = []
     for coef in (1.0, 2.5):
         torch.manual_seed(0)
-        outs.append(DBCLoss(actor, contraction_coef=coef, contraction_type="eigen_exact")(td))
+        outs.append(DBCLoss(actor, contraction=dict(coef=coef, type="eigen_exact"))(td))
     torch.testing.assert_close(outs[1]["loss_contraction"], 2.5 * outs[0]["loss_contraction"])
     torch.testing.assert_close(outs[1]["contraction_violation"], outs[0]["contraction_violation"])
     torch.testing.assert_close(outs[0]["loss_contraction"], outs[0]["contraction_violation"])
@@ -167,7 +167,7 @@ def test_coef_scales_contraction_term():
 @pytest.mark.parametrize("contraction_type", CONTRACTION_TYPES)
 def test_every_contraction_type_through_the_loss(contraction_type):
     actor = make_actor()
-    out = DBCLoss(actor, contraction_coef=0.3, contraction_type=contraction_type)(batch())
+    out = DBCLoss(actor, contraction=dict(coef=0.3, type=contraction_type))(batch())
     assert torch.isfinite(out["loss_contraction"]) and torch.isfinite(out["lambda_max"])
     torch.testing.assert_close(out["loss_contraction"], 0.3 * out["contraction_violation"])
     (out["loss_diffusion"] + out["loss_contraction"]).backward()
@@ -178,17 +178,17 @@ def test_contraction_batch_size_and_time_fraction(monkeypatch):
     seen = {}
     original = common.contraction_penalty
 
-    def spy(eps_fn, noisy_action, t, schedule, **kwargs):
+    def spy(eps_fn, noisy_action, t, schedule, config, **kwargs):
         seen["shape"], seen["t"] = noisy_action.shape, t
-        return original(eps_fn, noisy_action, t, schedule, **kwargs)
+        return original(eps_fn, noisy_action, t, schedule, config, **kwargs)
 
     monkeypatch.setattr(common, "contraction_penalty", spy)
     actor = make_actor()
-    DBCLoss(actor, contraction_coef=1.0, contraction_batch_size=5, contraction_time_fraction=0.2)(batch(n=32))
+    DBCLoss(actor, contraction=dict(coef=1.0, batch_size=5, time_fraction=0.2))(batch(n=32))
     assert seen["shape"] == (5, 2)
     t_eps = actor.schedule.t_eps
     assert (seen["t"] >= t_eps).all() and (seen["t"] <= t_eps + 0.2 * (1 - t_eps) + 1e-6).all()
-    DBCLoss(actor, contraction_coef=1.0)(batch(n=32))
+    DBCLoss(actor, contraction=dict(coef=1.0))(batch(n=32))
     assert seen["shape"] == (32, 2) and seen["t"].max() > 0.5
 
 
@@ -200,7 +200,7 @@ def test_reductions():
     outs = {}
     for reduction in ("mean", "sum", "none"):
         torch.manual_seed(1)
-        outs[reduction] = DBCLoss(actor, contraction_coef=0.5, reduction=reduction)(td)
+        outs[reduction] = DBCLoss(actor, contraction=dict(coef=0.5), reduction=reduction)(td)
     per_sample = outs["none"]["loss_diffusion"]
     assert per_sample.shape == (12,)
     torch.testing.assert_close(per_sample, plain_diffusion_loss(actor, td, seed=1))
@@ -244,7 +244,7 @@ def _train(contraction_coef, steps=200, seed=0):
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(256), batch_size=64)
     rb.extend(data)
     actor = make_actor(seed=seed)
-    loss_fn = DBCLoss(actor, contraction_coef=contraction_coef, contraction_type="step_map")
+    loss_fn = DBCLoss(actor, contraction=dict(coef=contraction_coef, type="step_map"))
     opt = torch.optim.Adam(loss_fn.parameters(), lr=3e-3)
 
     def full_loss():
@@ -309,19 +309,19 @@ def test_non_finite_input_raises(key):
 
 def test_bad_constructor_arguments():
     actor = make_actor()
-    with pytest.raises(ValueError, match="unknown contraction_type 'lipschitz'.*'step_map'"):
-        DBCLoss(actor, contraction_type="lipschitz")
-    with pytest.raises(ValueError, match="contraction_coef must be >= 0, got -1.0"):
-        DBCLoss(actor, contraction_coef=-1.0)
-    with pytest.raises(ValueError, match="contraction_coef"):
-        DBCLoss(actor, contraction_coef=float("nan"))
-    with pytest.raises(ValueError, match="contraction_threshold must be >= 0"):
-        DBCLoss(actor, contraction_threshold=-0.5)
+    with pytest.raises(ValueError, match="unknown contraction type 'lipschitz'.*'step_map'"):
+        DBCLoss(actor, contraction=dict(type="lipschitz"))
+    with pytest.raises(ValueError, match="contraction coef must be >= 0, got -1.0"):
+        DBCLoss(actor, contraction=dict(coef=-1.0))
+    with pytest.raises(ValueError, match="contraction coef"):
+        DBCLoss(actor, contraction=dict(coef=float("nan")))
+    with pytest.raises(ValueError, match="contraction threshold must be >= 0"):
+        DBCLoss(actor, contraction=dict(threshold=-0.5))
     with pytest.raises(ValueError, match="unknown contraction estimator 'svd'"):
-        DBCLoss(actor, contraction_estimator="svd")
-    with pytest.raises(ValueError, match="contraction_time_fraction must be in"):
-        DBCLoss(actor, contraction_time_fraction=0.0)
-    with pytest.raises(ValueError, match="contraction_batch_size must be >= 1"):
-        DBCLoss(actor, contraction_batch_size=0)
+        DBCLoss(actor, contraction=dict(estimator="svd"))
+    with pytest.raises(ValueError, match="contraction time_fraction must be in"):
+        DBCLoss(actor, contraction=dict(time_fraction=0.0))
+    with pytest.raises(ValueError, match="contraction batch_size must be >= 1"):
+        DBCLoss(actor, contraction=dict(batch_size=0))
     with pytest.raises(ValueError, match="num_power_iterations must be >= 1"):
-        DBCLoss(actor, num_power_iterations=0)
+        DBCLoss(actor, contraction=dict(num_power_iterations=0))

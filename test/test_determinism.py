@@ -47,11 +47,11 @@ def _train(make_loss, keys, seed, steps=100):
 
 
 def _run_dbc(seed):
-    return _train(lambda: DBCLoss(_actor(5), contraction_coef=1.0), ("loss_diffusion", "loss_contraction"), seed)
+    return _train(lambda: DBCLoss(_actor(5), contraction=dict(coef=1.0)), ("loss_diffusion", "loss_contraction"), seed)
 
 
 def _run_edp(seed):
-    return _train(lambda: EDPLoss(_actor(3), make_qvalue_network(4, 2, hidden_dim=32), contraction_coef=0.1),
+    return _train(lambda: EDPLoss(_actor(3), make_qvalue_network(4, 2, hidden_dim=32), contraction=dict(coef=0.1)),
                   ("loss_actor", "loss_qvalue"), seed)
 
 

@@ -9,7 +9,7 @@ from torchrl.data import Bounded
 
 import torchrl_cdp.contraction.losses as contraction_losses
 from torchrl_cdp import EMA, ContractiveDiffusionActor, DBCLoss
-from torchrl_cdp.contraction import contraction_penalty
+from torchrl_cdp.contraction import ContractionConfig, contraction_penalty
 from torchrl_cdp.contraction.losses import AUTO_EXACT_MAX_DIM
 from torchrl_cdp.diffusion import make_schedule
 from torchrl_cdp.nn import (
@@ -139,8 +139,8 @@ def test_double_backward_through_the_contraction_term():
     net = unzeroed(make_net())
     x, t, cond = inputs()
     sched = make_schedule("linear")
-    loss, lam = contraction_penalty(lambda a: net(a, t, cond), x, t, sched, contraction_type="frobenius",
-                                    estimator="matrix_free")
+    loss, lam = contraction_penalty(lambda a: net(a, t, cond), x, t, sched,
+                                    ContractionConfig(type="frobenius", estimator="matrix_free"))
     assert loss.shape == (5,) and torch.isfinite(lam).all()
     loss.mean().backward()
     reached = {n for n, p in net.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
@@ -245,7 +245,7 @@ def _warm_up(loss_fn, steps=2, lr=1e-3):
 def test_dbc_loss_on_chunks_uses_the_matrix_free_estimator(monkeypatch):
     assert D > AUTO_EXACT_MAX_DIM  # so "auto" must not build a 112 x 112 Jacobian
     actor = make_chunk_actor()
-    loss_fn = DBCLoss(actor, contraction_coef=1.0, contraction_type="frobenius_x0", contraction_estimator="auto")
+    loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, type="frobenius_x0", estimator="auto"))
     _warm_up(loss_fn)
 
     def no_exact(*args, **kwargs):
@@ -267,7 +267,7 @@ def test_dbc_loss_on_chunks_uses_the_matrix_free_estimator(monkeypatch):
 
 def test_default_step_map_term_on_chunks_runs():
     actor = make_chunk_actor()
-    loss_fn = DBCLoss(actor, contraction_coef=1.0, contraction_batch_size=2)
+    loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, batch_size=2))
     _warm_up(loss_fn, steps=1)
     out = loss_fn(image_td())
     assert torch.isfinite(out["lambda_max"]) and out["contraction_violation"] >= 0

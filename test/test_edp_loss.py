@@ -79,7 +79,7 @@ def q_of(loss, params, obs, action):
 # --- contract --------------------------------------------------------------------------------
 
 def test_output_keys_values_and_in_keys():
-    loss_fn = make_loss(eta=0.5, contraction_coef=0.3, contraction_type="frobenius_x0")
+    loss_fn = make_loss(eta=0.5, contraction=dict(coef=0.3, type="frobenius_x0"))
     td = transitions()
     keys_before = set(td.keys(True, True))
     out = loss_fn(td)
@@ -142,7 +142,7 @@ def test_dispatch_with_keyword_tensors():
 
 @pytest.mark.parametrize("action_approximation", [True, False])
 def test_actor_loss_reaches_only_the_actor_and_qvalue_loss_only_the_critic(action_approximation):
-    loss_fn = make_loss(contraction_coef=0.1, contraction_type="frobenius_x0",
+    loss_fn = make_loss(contraction=dict(coef=0.1, type="frobenius_x0"),
                         action_approximation=action_approximation)
     actor_params = list(loss_fn.actor_network_params.values(True, True))
     q_params = list(loss_fn.qvalue_network_params.values(True, True))
@@ -370,13 +370,13 @@ def test_coef_zero_computes_no_jacobian(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("contraction computed with contraction_coef=0")
 
-    monkeypatch.setattr(edp, "contraction_term", boom)
+    monkeypatch.setattr(common, "contraction_term", boom)
     monkeypatch.setattr(common, "contraction_penalty", boom)
     td = transitions()
-    out = make_loss(contraction_coef=0.0)(td)  # must not raise
+    out = make_loss(contraction=dict(coef=0.0))(td)  # must not raise
     assert out["loss_contraction"] == 0 and torch.isnan(out["lambda_max"])
     with pytest.raises(AssertionError, match="contraction computed"):
-        make_loss(contraction_coef=0.1)(td)  # the patch is live
+        make_loss(contraction=dict(coef=0.1))(td)  # the patch is live
 
 
 @pytest.mark.parametrize("action_approximation", [True, False])
@@ -384,18 +384,19 @@ def test_contraction_on_the_q_branch_inputs_within_the_time_window(monkeypatch, 
     seen = {}
     original = common.contraction_penalty
 
-    def spy(eps_fn, noisy_action, t, schedule, **kwargs):
+    def spy(eps_fn, noisy_action, t, schedule, config, **kwargs):
         seen["shape"], seen["t"] = noisy_action.shape, t
-        return original(eps_fn, noisy_action, t, schedule, **kwargs)
+        return original(eps_fn, noisy_action, t, schedule, config, **kwargs)
 
     monkeypatch.setattr(common, "contraction_penalty", spy)
-    loss_fn = make_loss(contraction_coef=1.0, contraction_batch_size=5, action_approximation=action_approximation)
+    loss_fn = make_loss(contraction=dict(coef=1.0, batch_size=5, time_fraction=0.1),
+                        action_approximation=action_approximation)
     out = loss_fn(transitions(n=32))
     assert seen["shape"] == (5, ACT)
     t_eps = loss_fn.actor_network.schedule.t_eps
-    assert (seen["t"] >= t_eps).all() and (seen["t"] <= t_eps + 0.1 * (1 - t_eps) + 1e-6).all()  # default 10%
+    assert (seen["t"] >= t_eps).all() and (seen["t"] <= t_eps + 0.1 * (1 - t_eps) + 1e-6).all()  # the authors' 10%
     assert torch.isfinite(out["lambda_max"])
-    make_loss(contraction_coef=1.0, contraction_time_fraction=1.0)(transitions(n=32))
+    make_loss(contraction=dict(coef=1.0, time_fraction=1.0))(transitions(n=32))
     assert seen["shape"] == (32, ACT) and seen["t"].max() > 0.5
 
 
@@ -435,7 +436,7 @@ def test_reductions_and_masks():
     outs = {}
     for reduction in ("mean", "sum", "none"):
         torch.manual_seed(1)
-        outs[reduction] = make_loss(reduction=reduction, contraction_coef=0.2)(td.clone())
+        outs[reduction] = make_loss(reduction=reduction, contraction=dict(coef=0.2))(td.clone())
     for key in ("loss_actor", "loss_qvalue", "loss_diffusion", "loss_contraction"):
         assert outs["none"][key].shape == (12,), key
         torch.testing.assert_close(outs["mean"][key], outs["none"][key].mean())
@@ -446,7 +447,7 @@ def test_reductions_and_masks():
     masked = td.clone()
     masked["collector", "mask"] = mask.unsqueeze(-1)
     torch.manual_seed(1)
-    out = make_loss(contraction_coef=0.2)(masked)
+    out = make_loss(contraction=dict(coef=0.2))(masked)
     torch.testing.assert_close(out["loss_qvalue"], outs["none"]["loss_qvalue"][mask].mean())
     torch.testing.assert_close(out["loss_actor"], outs["none"]["loss_actor"][mask].mean())
 
@@ -486,7 +487,7 @@ def test_seeded_training_lowers_the_q_loss():
     data = transitions(n=256, seed=1)
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(256), batch_size=64)
     rb.extend(data)
-    loss_fn = make_loss(contraction_coef=0.01, contraction_type="frobenius_x0")
+    loss_fn = make_loss(contraction=dict(coef=0.01, type="frobenius_x0"))
     loss_fn.make_value_estimator(ValueEstimators.TD0, gamma=0.9)
     updater = SoftUpdate(loss_fn, tau=0.005)
     actor_opt = torch.optim.Adam(loss_fn.actor_network_params.values(True, True), lr=1e-3)
@@ -536,10 +537,10 @@ def test_mismatched_action_dims_raise_value_error():
 
 def test_bad_constructor_arguments():
     actor, q = make_actor(), make_q()
-    with pytest.raises(ValueError, match="unknown contraction_type 'lipschitz'"):
-        EDPLoss(actor, q, contraction_type="lipschitz")
-    with pytest.raises(ValueError, match="contraction_coef must be >= 0"):
-        EDPLoss(actor, q, contraction_coef=-1.0)
+    with pytest.raises(ValueError, match="unknown contraction type 'lipschitz'"):
+        EDPLoss(actor, q, contraction=dict(type="lipschitz"))
+    with pytest.raises(ValueError, match="contraction coef must be >= 0"):
+        EDPLoss(actor, q, contraction=dict(coef=-1.0))
     with pytest.raises(ValueError, match="eta must be a finite number >= 0, got -1"):
         EDPLoss(actor, q, eta=-1.0)
     with pytest.raises(ValueError, match="loss_function must be one of"):

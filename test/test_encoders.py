@@ -342,7 +342,7 @@ def test_actor_with_a_nested_tensordict_observation():
                                       denoiser_kwargs={"hidden_dim": 16}).eval()
     td = TensorDict({"obs": obs_td()}, [4])
     assert actor(td)["action"].shape == (4, 3)
-    loss_fn = DBCLoss(actor, contraction_coef=0.0)
+    loss_fn = DBCLoss(actor, contraction=dict(coef=0.0))
     loss_fn.set_keys(observation="obs")
     td["action"] = torch.rand(4, 3)
     assert torch.isfinite(loss_fn(td)["loss_diffusion"])
@@ -358,7 +358,7 @@ def image_batch(b=4, seed=0):
 
 def test_dbc_loss_trains_the_encoder():
     actor = make_image_actor()
-    loss_fn = DBCLoss(actor, contraction_coef=1.0, contraction_type="frobenius_x0")
+    loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, type="frobenius_x0"))
     assert loss_fn.in_keys == ["observation", *ROBOMIMIC_IMAGE_KEYS, "action"]
     out = loss_fn(image_batch())
     (out["loss_diffusion"] + out["loss_contraction"]).backward()

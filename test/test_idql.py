@@ -151,7 +151,7 @@ def test_value_loss_is_the_expectile_regression_and_qvalue_loss_the_iql_td_error
 
 
 def test_each_loss_reaches_only_its_own_network():
-    loss_fn = make_loss(contraction_coef=0.1, contraction_type="frobenius")
+    loss_fn = make_loss(contraction=dict(coef=0.1, type="frobenius"))
     out = loss_fn(transitions())
     groups = {"actor": loss_fn.actor_network_params, "qvalue": loss_fn.qvalue_network_params,
               "value": loss_fn.value_network_params}
@@ -166,9 +166,8 @@ def test_each_loss_reaches_only_its_own_network():
 
 
 def test_actor_loss_is_dbc_with_the_same_draws(monkeypatch):
-    loss_fn = make_loss(contraction_coef=0.5, contraction_type="frobenius", contraction_batch_size=8)
-    dbc = DBCLoss(loss_fn.actor_network, contraction_coef=0.5, contraction_type="frobenius",
-                  contraction_batch_size=8)
+    loss_fn = make_loss(contraction=dict(coef=0.5, type="frobenius", batch_size=8))
+    dbc = DBCLoss(loss_fn.actor_network, contraction=dict(coef=0.5, type="frobenius", batch_size=8))
     td = transitions()
     torch.manual_seed(7)
     out = loss_fn(td.clone())
@@ -193,9 +192,9 @@ def test_contraction_term_runs_only_when_the_coefficient_is_positive(monkeypatch
 
     monkeypatch.setattr(common, "contraction_term", spy)
     td = transitions()
-    out0 = make_loss(contraction_coef=0.0)(td.clone())
+    out0 = make_loss(contraction=dict(coef=0.0))(td.clone())
     assert calls == [] and torch.isnan(out0["lambda_max"]) and out0["loss_contraction"] == 0
-    out1 = make_loss(contraction_coef=0.2)(td.clone())  # default contraction type
+    out1 = make_loss(contraction=dict(coef=0.2))(td.clone())  # default contraction type
     assert calls == [0.2] and torch.isfinite(out1["lambda_max"]) and torch.isfinite(out1["contraction_violation"])
     torch.testing.assert_close(out1["loss_contraction"], 0.2 * out1["contraction_violation"])
 
@@ -311,10 +310,10 @@ def test_bad_constructor_arguments():
         IDQLLoss(actor, q, v, num_qvalue_nets=0)
     with pytest.raises(ValueError, match=r"qvalue_network takes actions of size 3 but the actor's .* shape \(2,\)"):
         IDQLLoss(actor, make_qvalue_network(OBS, ACT + 1, hidden_dim=8), v)
-    with pytest.raises(ValueError, match="contraction_coef must be >= 0"):
-        IDQLLoss(actor, q, v, contraction_coef=-1.0)
-    with pytest.raises(ValueError, match="unknown contraction_type 'lipschitz'"):
-        IDQLLoss(actor, q, v, contraction_type="lipschitz")
+    with pytest.raises(ValueError, match="contraction coef must be >= 0"):
+        IDQLLoss(actor, q, v, contraction=dict(coef=-1.0))
+    with pytest.raises(ValueError, match="unknown contraction type 'lipschitz'"):
+        IDQLLoss(actor, q, v, contraction=dict(type="lipschitz"))
 
 
 def test_set_keys_renames_the_action_and_a_critic_reading_other_keys_is_refused():

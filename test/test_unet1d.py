@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from torchrl_cdp import ContractiveDiffusionActor, DBCLoss
-from torchrl_cdp.contraction import batched_jacobian, contraction_penalty
+from torchrl_cdp.contraction import ContractionConfig, batched_jacobian, contraction_penalty
 from torchrl_cdp.contraction.losses import AUTO_EXACT_MAX_DIM
 from torchrl_cdp.diffusion import make_schedule
 from torchrl_cdp.nn import SEQUENCE_DENOISERS, UNET_PRESETS, ConditionalUnet1d, make_denoiser
@@ -169,8 +169,8 @@ def test_contraction_gradient_matches_finite_differences(estimator):
 
     def penalty():
         torch.manual_seed(1)  # the same Hutchinson probes at every evaluation
-        loss, _ = contraction_penalty(lambda a: net(a, t, cond), x, t, sched, contraction_type="frobenius",
-                                      estimator=estimator)
+        loss, _ = contraction_penalty(lambda a: net(a, t, cond), x, t, sched,
+                                      ContractionConfig(type="frobenius", estimator=estimator))
         return loss.sum()
 
     net.zero_grad()
@@ -193,8 +193,8 @@ def test_contraction_term_on_chunks_reaches_the_parameters():
     net = make_net()
     x, t, cond = inputs()
     sched = make_schedule("linear")
-    loss, lam = contraction_penalty(lambda a: net(a, t, cond), x, t, sched, contraction_type="frobenius",
-                                    estimator="matrix_free")
+    loss, lam = contraction_penalty(lambda a: net(a, t, cond), x, t, sched,
+                                    ContractionConfig(type="frobenius", estimator="matrix_free"))
     assert loss.shape == (5,) and torch.isfinite(loss).all() and torch.isfinite(lam).all()
     loss.mean().backward()
     reached = {n for n, p in net.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
@@ -293,7 +293,7 @@ def test_actor_samples_chunks_within_bounds():
 def test_dbc_loss_contraction_on_chunks_reaches_every_parameter():
     assert D > AUTO_EXACT_MAX_DIM  # "auto" takes the matrix-free (JVP / VJP) estimator here
     actor = make_chunk_actor()
-    loss_fn = DBCLoss(actor, contraction_coef=1.0, contraction_type="frobenius_x0", contraction_estimator="auto")
+    loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, type="frobenius_x0", estimator="auto"))
     out = loss_fn(chunk_td(seed=5))
     assert torch.isfinite(out["loss_contraction"]) and out["loss_contraction"] > 0
     out["loss_contraction"].backward()
@@ -301,7 +301,7 @@ def test_dbc_loss_contraction_on_chunks_reaches_every_parameter():
     assert reached == {n for n, _ in actor.named_parameters()} - {"denoiser.final.1.bias"}
     assert all(torch.isfinite(p.grad).all() for p in actor.parameters() if p.grad is not None)
     # the package's default term (step_map) on a sub-batch runs too
-    loss_fn = DBCLoss(actor, contraction_coef=1.0, contraction_batch_size=2)
+    loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, batch_size=2))
     out = loss_fn(chunk_td(seed=6))
     assert torch.isfinite(out["lambda_max"]) and out["contraction_violation"] >= 0
     actor.zero_grad()

@@ -172,9 +172,9 @@ def train_toy(cfg: ToyRunConfig, progress: bool = False) -> ToyResult:
     torch.manual_seed(cfg.seed)
     buffer = make_toy_buffer(cfg.mixture, cfg.dataset_size, cfg.batch_size, seed=cfg.seed)
     actor = make_toy_actor(cfg)
-    loss_fn = DBCLoss(actor, contraction_coef=cfg.contraction_coef, contraction_type=cfg.contraction_type,
-                      contraction_threshold=cfg.contraction_threshold,
-                      contraction_time_fraction=cfg.contraction_time_fraction)
+    loss_fn = DBCLoss(actor, contraction=dict(coef=cfg.contraction_coef, type=cfg.contraction_type,
+                                              threshold=cfg.contraction_threshold,
+                                              time_fraction=cfg.contraction_time_fraction))
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr)
     history, snapshots, step_time = [], {}, 0.0
     snap_states = torch.tensor(cfg.eval_states, dtype=torch.float32).reshape(-1, 1)

@@ -19,25 +19,29 @@ from .jacobian import (
     symmetrize,
     vjp_batched,
 )
+from .config import DEFAULT_CONTRACTION_TYPE, ESTIMATORS, ContractionConfig
 from .losses import (
     CONTRACTION_TYPES,
-    DEFAULT_CONTRACTION_TYPE,
-    ESTIMATORS,
-    check_contraction_args,
+    PENALTIES,
+    STEP_MAP_TYPES,
+    PenaltyInputs,
+    chain_hinge,
     contraction_penalty,
     eigen_hinge,
     mean_squared_frobenius,
     penalty_times,
+    register_penalty,
     shifted_frobenius,
-    solver_next_time,
+    spectral_norm,
     step_map_hinge,
 )
 
 __all__ = [
-    "CONTRACTION_TYPES", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS", "action_spread", "actor_sensitivity",
-    "batched_jacobian", "check_contraction_args", "contraction_penalty", "eigen_hinge",
+    "CONTRACTION_TYPES", "ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS", "PENALTIES", "PenaltyInputs",
+    "STEP_MAP_TYPES", "action_spread", "actor_sensitivity", "chain_hinge", "register_penalty", "spectral_norm",
+    "batched_jacobian", "contraction_penalty", "eigen_hinge",
     "finite_difference_sensitivity", "hutchinson_sq_frobenius", "jacobian_x0_from_eps", "jvp_batched",
     "lambda_max_exact", "lambda_profile", "mean_squared_frobenius", "mode_statistics", "penalty_times",
-    "power_iteration", "rayleigh_quotient", "sampler_sensitivity", "shifted_frobenius", "solver_next_time",
+    "power_iteration", "rayleigh_quotient", "sampler_sensitivity", "shifted_frobenius",
     "step_map_hinge", "sym_matvec", "symmetrize", "vjp_batched",
 ]

@@ -1,8 +1,10 @@
-"""Contraction penalties on the denoiser Jacobian (paper section 3.2, appendix E; METHOD.md sections 2-4).
+"""Contraction penalties on the denoiser Jacobian (paper section 3.2, appendix E; docs/method.md).
 
-Each penalty is selected by name (``contraction_type``) and computed per sample by
-:func:`contraction_penalty` from an epsilon function ``eps_fn(a_t) -> eps_hat`` (time and
-observation held fixed). Names:
+Every penalty is a function in the registry :data:`PENALTIES` (name -> function, like
+:data:`~torchrl_cdp.diffusion.SAMPLERS`), selected by :attr:`ContractionConfig.type
+<torchrl_cdp.contraction.ContractionConfig.type>` and called by :func:`contraction_penalty` with one
+:class:`PenaltyInputs`. Each returns a per-sample term and a detached estimate of the penalised
+operator's largest eigenvalue or singular value. Names:
 
 ================  ==============================================================  ==========
 name              per-sample term                                                 source
@@ -12,36 +14,49 @@ name              per-sample term                                               
 ``eigen_exact``   as ``eigen`` with the exact ``lambda_max`` (eigvalsh)           small ``d``
 ``frobenius_x0``  ``mean((J_x0_sym + beta I)^2)`` (squared, over ``d^2``)          authors' code
 ``rayleigh_x0``   ``lambda_hat(J_x0_sym)`` after power iteration, linear           authors' code
-``step_map``      ``relu(lambda_max(M_sym) - (1 - beta))``, ``M = a I + b J_x0``   sampler-aware
+``step_map``      ``relu(lambda_max(M_sym) - (1 - beta))``, ``M = a I + b J_x0``   sampler step
+``step_norm``     ``relu(sigma_max(M) - (1 - beta))``, spectral norm of ``M``      sampler step
+``chain``         ``relu(mean_i log sigma_max(M_i) - log(1 - beta))`` along the    whole sampler
+                  sampler's own trajectory from noise (all its steps)
 ================  ==============================================================  ==========
 
-``step_map`` bounds the Jacobian ``M`` of the solver's actual step ``x_t -> x_s`` (first order
-DPM-Solver++, i.e. DDIM, at the solver's log-SNR step): sampling runs from ``t = 1`` to ``0``,
-and there ``r I + c J_eps`` with ``c < 0`` expands when ``J_eps`` is pushed down (METHOD.md
-section 4), so the paper's forward-time bound does not make the sampler contract. Which one is
-the package default is decided by the toy study (README, ``examples/toy_2d``).
+``M = a I + b J_x0`` is the Jacobian of one step of the actor's own sampler
+(:meth:`ContractiveDiffusionActor.sampler_steps <torchrl_cdp.ContractiveDiffusionActor.sampler_steps>`:
+its grid, spacing and solver), so the step-map penalties are evaluated at the sampler's grid times and
+bound steps the sampler takes. Sampling runs from ``t = 1`` to ``0``, and there one step's Jacobian
+``r I + c J_eps`` with ``c < 0`` expands when ``J_eps`` is pushed down (docs/method.md, "Time
+direction"), so the paper's forward-time bound does not make the sampler contract. A hinge on each
+step alone bounds every step but not their product; ``chain`` bounds the product (its geometric mean
+per step) on the sampler's trajectories. Which one is the package default is decided by measurement
+(docs/results.md).
 
 Example:
     >>> import torch
-    >>> from torchrl_cdp.contraction import contraction_penalty
+    >>> from torchrl_cdp.contraction import ContractionConfig, contraction_penalty
     >>> from torchrl_cdp.diffusion import make_schedule
     >>> sched = make_schedule("linear")
     >>> a, t = torch.randn(8, 2), torch.rand(8) * 0.9 + 0.05
     >>> eps_fn = lambda x: 0.5 * x               # J_eps = 0.5 I
-    >>> loss, lam = contraction_penalty(eps_fn, a, t, sched, contraction_type="frobenius", threshold=0.1)
+    >>> loss, lam = contraction_penalty(eps_fn, a, t, sched, ContractionConfig(type="frobenius", threshold=0.1))
     >>> bool(torch.allclose(loss, torch.full((8,), 0.6 * 2 ** 0.5)))
     True
 """
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+from typing import Callable
+
 import torch
 
-from ..diffusion.samplers import step_map_coefficients
 from ..diffusion.schedules import VPSchedule
+from .config import DEFAULT_CONTRACTION_TYPE, ESTIMATORS, ContractionConfig
 from .jacobian import (
+    _graph,
+    _use_autograd,
+    _vjp_and_jvp,
     batched_jacobian,
     hutchinson_sq_frobenius,
-    jacobian_x0_from_eps,
     lambda_max_exact,
     power_iteration,
     rayleigh_quotient,
@@ -53,20 +68,20 @@ __all__ = [
     "CONTRACTION_TYPES",
     "DEFAULT_CONTRACTION_TYPE",
     "ESTIMATORS",
+    "PENALTIES",
+    "STEP_MAP_TYPES",
+    "PenaltyInputs",
+    "register_penalty",
     "contraction_penalty",
     "shifted_frobenius",
     "eigen_hinge",
     "mean_squared_frobenius",
     "step_map_hinge",
+    "chain_hinge",
     "penalty_times",
-    "solver_next_time",
-    "check_contraction_args",
+    "spectral_norm",
 ]
 
-CONTRACTION_TYPES = ("frobenius", "eigen", "eigen_exact", "frobenius_x0", "rayleigh_x0", "step_map")
-#: chosen by the toy study's measurements (README, "Which contraction loss is the default")
-DEFAULT_CONTRACTION_TYPE = "step_map"
-ESTIMATORS = ("auto", "exact", "matrix_free")
 #: above this action dimension ``estimator="auto"`` switches from exact Jacobians to matrix-free
 AUTO_EXACT_MAX_DIM = 16
 
@@ -102,31 +117,17 @@ def penalty_times(t: torch.Tensor, time_fraction: float, t_eps: float) -> torch.
     The map keeps the window uniformly covered without wasting Jacobians on masked samples.
     """
     if not 0.0 < time_fraction <= 1.0:
-        raise ValueError(f"contraction_time_fraction must be in (0, 1], got {time_fraction}")
+        raise ValueError(f"contraction time_fraction must be in (0, 1], got {time_fraction}")
     return t_eps + time_fraction * (t - t_eps)
 
 
-def solver_next_time(schedule: VPSchedule, t: torch.Tensor, num_solver_steps: int) -> torch.Tensor:
-    """The time ``s < t`` one solver step later on the log-SNR-uniform grid of ``num_solver_steps`` steps."""
-    ends = torch.tensor([schedule.t_max, schedule.t_eps], dtype=torch.float64)
-    lam_end = schedule.log_snr(ends)
-    step = float(lam_end[1] - lam_end[0]) / num_solver_steps
-    return schedule.inverse_log_snr(schedule.log_snr(t) + step)
-
-
-def check_contraction_args(contraction_type: str, threshold: float, num_power_iterations: int,
-                           estimator: str, num_probes: int) -> None:
-    """ValueError naming the first bad contraction argument."""
-    if contraction_type not in CONTRACTION_TYPES:
-        raise ValueError(f"unknown contraction_type {contraction_type!r}; expected one of {list(CONTRACTION_TYPES)}")
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"unknown contraction estimator {estimator!r}; expected one of {list(ESTIMATORS)}")
-    if not threshold >= 0:
-        raise ValueError(f"contraction_threshold must be >= 0, got {threshold}")
-    if int(num_power_iterations) < 1:
-        raise ValueError(f"num_power_iterations must be >= 1, got {num_power_iterations}")
-    if int(num_probes) < 1:
-        raise ValueError(f"num_probes must be >= 1, got {num_probes}")
+def chain_hinge(log_norms: torch.Tensor, beta: float) -> torch.Tensor:
+    """``relu(mean_i log sigma_i - log(1 - beta))`` over the last dim (the steps of one trajectory): the
+    whole sampler's Lipschitz bound ``prod_i sigma_i`` must be at most ``(1 - beta)^M``; steps may trade
+    contraction among themselves, the product may not grow."""
+    if beta >= 1:
+        raise ValueError(f"the chain penalty needs threshold (beta) < 1, got {beta}")
+    return torch.relu(log_norms.mean(-1) - math.log1p(-beta))
 
 
 def _check_points(noisy_action: torch.Tensor, t: torch.Tensor) -> None:
@@ -146,90 +147,226 @@ def _check_points(noisy_action: torch.Tensor, t: torch.Tensor) -> None:
                          f"{tuple(t.shape)}")
 
 
+# --- the registry -------------------------------------------------------------------------------------
+
+@dataclass
+class PenaltyInputs:
+    """What a penalty function receives.
+
+    Attributes:
+        eps_fn: batched ``a -> eps_hat(a)`` with times and conditions closed over.
+        x: ``[N, d]`` points where the Jacobian is taken; ``t``: ``[N]`` their times.
+        schedule: the actor's noise schedule.
+        config: the :class:`~torchrl_cdp.contraction.ContractionConfig`.
+        exact: exact Jacobians (else matrix-free products).
+        step_a / step_b: ``[N]`` coefficients of the sampler step taken from each point
+            (``M = a I + b J_x0``); set for the step-map penalties.
+        chain_length: consecutive points per trajectory (``chain``: ``N = B * chain_length``).
+    """
+
+    eps_fn: Callable[[torch.Tensor], torch.Tensor]
+    x: torch.Tensor
+    t: torch.Tensor
+    schedule: VPSchedule
+    config: ContractionConfig
+    exact: bool
+    step_a: torch.Tensor | None = None
+    step_b: torch.Tensor | None = None
+    chain_length: int = 1
+
+    def x0_fn(self, a: torch.Tensor) -> torch.Tensor:
+        alpha = self.schedule.alpha(self.t).reshape(-1, 1)
+        sigma = self.schedule.sigma(self.t).reshape(-1, 1)
+        return (a - sigma * self.eps_fn(a)) / alpha
+
+
+PenaltyFn = Callable[[PenaltyInputs], "tuple[torch.Tensor, torch.Tensor]"]
+#: name -> penalty function ``fn(PenaltyInputs) -> (loss [B], lambda [B])``
+PENALTIES: dict[str, PenaltyFn] = {}
+#: penalties that bound the sampler's own steps: they need the step coefficients (and ``chain`` trajectories)
+STEP_MAP_TYPES: set[str] = set()
+
+
+def register_penalty(name: str, *, step_map: bool = False):
+    """Decorator adding a penalty function to :data:`PENALTIES` (``step_map=True``: it reads the sampler's
+    step coefficients ``step_a`` / ``step_b``)."""
+
+    def deco(fn: PenaltyFn) -> PenaltyFn:
+        if name in PENALTIES:
+            raise ValueError(f"a contraction penalty named {name!r} is already registered")
+        PENALTIES[name] = fn
+        if step_map:
+            STEP_MAP_TYPES.add(name)
+        return fn
+
+    return deco
+
+
+@register_penalty("frobenius")
+def _frobenius(p: PenaltyInputs):
+    return _frobenius_family(p, p.eps_fn, squared_mean=False)
+
+
+@register_penalty("frobenius_x0")
+def _frobenius_x0(p: PenaltyInputs):
+    return _frobenius_family(p, p.x0_fn, squared_mean=True)
+
+
+def _frobenius_family(p: PenaltyInputs, fn, squared_mean: bool):
+    beta, d = p.config.threshold, p.x.shape[-1]
+    if p.exact:
+        jac_sym = symmetrize(batched_jacobian(fn, p.x))
+        with torch.no_grad():
+            lam = lambda_max_exact(jac_sym)
+        loss = mean_squared_frobenius(jac_sym, beta) if squared_mean else shifted_frobenius(jac_sym, beta)
+        return loss, lam
+    matvec = sym_matvec(fn, p.x)
+    sq = hutchinson_sq_frobenius(lambda v: matvec(v) + beta * v, p.x, p.config.num_probes)
+    lam, _ = power_iteration(matvec, torch.randn_like(p.x), p.config.num_power_iterations)
+    loss = sq / d ** 2 if squared_mean else torch.sqrt(sq.clamp_min(1e-12))
+    return loss, lam
+
+
+@register_penalty("eigen")
+def _eigen(p: PenaltyInputs):
+    _, v = power_iteration(sym_matvec(p.eps_fn, p.x), torch.randn_like(p.x), p.config.num_power_iterations)
+    lam = rayleigh_quotient(p.eps_fn, p.x, v)
+    return eigen_hinge(lam, p.schedule.f(p.t), p.schedule.h(p.t), p.config.threshold), lam.detach()
+
+
+@register_penalty("eigen_exact")
+def _eigen_exact(p: PenaltyInputs):
+    lam = lambda_max_exact(symmetrize(batched_jacobian(p.eps_fn, p.x)))
+    return eigen_hinge(lam, p.schedule.f(p.t), p.schedule.h(p.t), p.config.threshold), lam.detach()
+
+
+@register_penalty("rayleigh_x0")
+def _rayleigh_x0(p: PenaltyInputs):
+    _, v = power_iteration(sym_matvec(p.x0_fn, p.x), torch.randn_like(p.x), p.config.num_power_iterations)
+    lam = rayleigh_quotient(p.x0_fn, p.x, v)
+    return lam, lam.detach()
+
+
+def _step_coefficients(p: PenaltyInputs):
+    if p.step_a is None or p.step_b is None:
+        raise ValueError(f"the {p.config.type!r} penalty bounds the sampler's steps and needs their coefficients "
+                         "(step_a, step_b): compute it through contraction_term(actor, ...) or pass "
+                         "ContractiveDiffusionActor.sampler_steps()'s coefficients")
+    return p.step_a, p.step_b
+
+
+@register_penalty("step_map", step_map=True)
+def _step_map(p: PenaltyInputs):
+    a, b = _step_coefficients(p)
+    x, k = p.x, p.config.num_power_iterations
+    if p.exact:
+        lam = a + b * lambda_max_exact(symmetrize(batched_jacobian(p.x0_fn, x)))
+        return step_map_hinge(lam, p.config.threshold), lam.detach()
+    a_, b_ = a.reshape(-1, 1), b.reshape(-1, 1)
+    x0_sym = sym_matvec(p.x0_fn, x)
+
+    def m_sym(u):
+        return a_ * u + b_ * x0_sym(u)
+
+    lam_dom, v = power_iteration(m_sym, torch.randn_like(x), k)
+    # power iteration finds the eigenvalue largest in magnitude; where that is negative it is
+    # lambda_min(M_sym), and a second pass on M_sym - lambda_min I (spectrum >= 0) finds lambda_max
+    neg = lam_dom < 0
+    if bool(neg.any()):
+        shift = torch.where(neg, lam_dom, torch.zeros_like(lam_dom)).reshape(-1, 1)
+        _, v_max = power_iteration(lambda u: m_sym(u) - shift * u, torch.randn_like(x), k)
+        v = torch.where(neg.reshape(-1, 1), v_max, v)
+    lam = a + b * rayleigh_quotient(p.x0_fn, x, v)
+    return step_map_hinge(lam, p.config.threshold), lam.detach()
+
+
+def spectral_norm(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, *,
+                  exact: bool, num_power_iterations: int = 3) -> torch.Tensor:
+    """Per-sample largest singular value of ``M = a I + b J_fn(x)`` (``a``, ``b``: ``[N]``), differentiable.
+
+    Exact: singular values of the stacked Jacobians. Matrix-free: power iteration on ``M^T M`` (one
+    JVP and one VJP per iteration, no graph) for the top right singular vector ``v``, then the
+    differentiable ``||M v||`` (one JVP with graph), a lower bound that is tight once ``v`` converged.
+    """
+    a_, b_ = a.reshape(-1, 1), b.reshape(-1, 1)
+    if exact:
+        eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
+        m = a_.unsqueeze(-1) * eye + b_.unsqueeze(-1) * batched_jacobian(fn, x)
+        return torch.linalg.matrix_norm(m, ord=2)
+    if not _use_autograd(x):
+        from torch.func import jvp, vjp
+
+        _, pullback = vjp(fn, x)
+        jv = lambda v: jvp(fn, (x,), (v,))[1]  # noqa: E731
+        jtu = lambda u: pullback(u)[0]  # noqa: E731
+        with torch.no_grad():
+            v = torch.nn.functional.normalize(torch.randn_like(x), dim=-1)
+            for _ in range(num_power_iterations):
+                u = a_ * v + b_ * jv(v)
+                v = torch.nn.functional.normalize(a_ * u + b_ * jtu(u), dim=-1)
+        return (a_ * v + b_ * jv(v)).norm(dim=-1)
+    xg, y = _graph(fn, x)
+    with torch.no_grad():
+        v = torch.nn.functional.normalize(torch.randn_like(x), dim=-1)
+        for _ in range(num_power_iterations):
+            u = a_ * v + b_ * _vjp_and_jvp(y, xg, v, False)[1]
+            v = torch.nn.functional.normalize(a_ * u + b_ * _vjp_and_jvp(y, xg, u, False)[0], dim=-1)
+    j_v = _vjp_and_jvp(y, xg, v, torch.is_grad_enabled())[1]
+    return (a_ * v + b_ * j_v).norm(dim=-1)
+
+
+@register_penalty("step_norm", step_map=True)
+def _step_norm(p: PenaltyInputs):
+    a, b = _step_coefficients(p)
+    sigma = spectral_norm(p.x0_fn, p.x, a, b, exact=p.exact, num_power_iterations=p.config.num_power_iterations)
+    return step_map_hinge(sigma, p.config.threshold), sigma.detach()
+
+
+@register_penalty("chain", step_map=True)
+def _chain(p: PenaltyInputs):
+    a, b = _step_coefficients(p)
+    sigma = spectral_norm(p.x0_fn, p.x, a, b, exact=p.exact, num_power_iterations=p.config.num_power_iterations)
+    log_norms = torch.log(sigma.clamp_min(1e-12)).reshape(-1, p.chain_length)
+    loss = chain_hinge(log_norms, p.config.threshold)
+    # the detached diagnostic: the whole sampler's Lipschitz bound prod_i sigma_i per trajectory
+    return loss, log_norms.sum(-1).exp().detach()
+
+
+CONTRACTION_TYPES = tuple(PENALTIES)
+
+
 # --- the penalty ----------------------------------------------------------------------------------
 
-def contraction_penalty(eps_fn, noisy_action: torch.Tensor, t: torch.Tensor, schedule: VPSchedule, *,
-                        contraction_type: str = DEFAULT_CONTRACTION_TYPE, threshold: float = 0.1,
-                        num_power_iterations: int = 3, estimator: str = "auto", num_probes: int = 1,
-                        num_solver_steps: int = 15) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-sample contraction term and a detached ``lambda_max`` estimate of the penalised operator.
+def contraction_penalty(eps_fn, noisy_action: torch.Tensor, t: torch.Tensor, schedule: VPSchedule,
+                        config: ContractionConfig | dict | None = None, *, step_a: torch.Tensor | None = None,
+                        step_b: torch.Tensor | None = None, chain_length: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample contraction term and a detached estimate of the penalised operator's norm.
 
     Args:
         eps_fn: batched ``a -> eps_hat(a, t, s)``, with times and conditions closed over.
         noisy_action: ``[B, d]`` points where the Jacobian is taken; ``t``: ``[B]`` their times.
         schedule: the actor's noise schedule.
-        contraction_type: one of :data:`CONTRACTION_TYPES`.
-        threshold: ``beta``.
-        num_power_iterations: ``K`` for the power-iteration variants.
-        estimator: ``"exact"`` (vmap(jacfwd) Jacobians, cost grows with ``d``), ``"matrix_free"``
-            (Hutchinson / power iteration from JVPs and VJPs, cost flat in ``d``), or ``"auto"``
-            (exact up to ``d = 16``). ``eigen`` and ``rayleigh_x0`` always use power iteration,
+        config: a :class:`~torchrl_cdp.contraction.ContractionConfig` (or a mapping of its fields);
+            ``config.type`` picks the function in :data:`PENALTIES`. ``estimator="auto"`` takes exact
+            Jacobians up to ``d = 16``; ``eigen`` and ``rayleigh_x0`` always use power iteration,
             ``eigen_exact`` always the exact Jacobian.
-        num_probes: Hutchinson probes of the matrix-free Frobenius estimators.
-        num_solver_steps: solver steps whose step size ``step_map`` uses.
+        step_a / step_b: ``[B]`` coefficients of the sampler step taken from each point (the
+            step-map penalties, :data:`STEP_MAP_TYPES`; from
+            :meth:`~torchrl_cdp.ContractiveDiffusionActor.sampler_steps`).
+        chain_length: for ``chain``, the number of consecutive points that make one trajectory.
 
     Returns:
-        ``(loss [B], lambda_max [B])``; ``lambda_max`` is of ``J_eps_sym`` for the ``eps``
-        variants, ``J_x0_sym`` for ``*_x0`` and of the step map ``M_sym`` for ``step_map``.
+        ``(loss [B'], lambda [B'])`` with ``B' = B / chain_length``; ``lambda`` is ``lambda_max`` of
+        ``J_eps_sym`` for the ``eps`` variants, of ``J_x0_sym`` for ``*_x0``, of ``M_sym`` for
+        ``step_map``, ``sigma_max(M)`` for ``step_norm`` and the product of the step norms for ``chain``.
     """
-    check_contraction_args(contraction_type, threshold, num_power_iterations, estimator, num_probes)
+    config = ContractionConfig.coerce(config)
     _check_points(noisy_action, t)
-    x, d = noisy_action, noisy_action.shape[-1]
-    beta = float(threshold)
-    alpha = schedule.alpha(t).reshape(-1, 1)
-    sigma = schedule.sigma(t).reshape(-1, 1)
-    exact = estimator == "exact" or (estimator == "auto" and d <= AUTO_EXACT_MAX_DIM)
-
-    def x0_fn(a):
-        return (a - sigma * eps_fn(a)) / alpha
-
-    if contraction_type in ("eigen", "eigen_exact"):
-        f, h = schedule.f(t), schedule.h(t)
-        if contraction_type == "eigen_exact":
-            lam = lambda_max_exact(symmetrize(batched_jacobian(eps_fn, x)))
-        else:
-            _, v = power_iteration(sym_matvec(eps_fn, x), torch.randn_like(x), num_power_iterations)
-            lam = rayleigh_quotient(eps_fn, x, v)
-        return eigen_hinge(lam, f, h, beta), lam.detach()
-
-    if contraction_type == "rayleigh_x0":
-        _, v = power_iteration(sym_matvec(x0_fn, x), torch.randn_like(x), num_power_iterations)
-        lam = rayleigh_quotient(x0_fn, x, v)
-        return lam, lam.detach()
-
-    if contraction_type == "step_map":
-        a, b = step_map_coefficients(schedule, t, solver_next_time(schedule, t, num_solver_steps))
-        if exact:
-            lam_x0 = lambda_max_exact(symmetrize(batched_jacobian(x0_fn, x)))
-            lam = a + b * lam_x0
-        else:
-            a_, b_ = a.reshape(-1, 1), b.reshape(-1, 1)
-            x0_sym = sym_matvec(x0_fn, x)
-
-            def m_sym(u):
-                return a_ * u + b_ * x0_sym(u)
-
-            lam_dom, v = power_iteration(m_sym, torch.randn_like(x), num_power_iterations)
-            # power iteration finds the eigenvalue largest in magnitude; where that is negative it is
-            # lambda_min(M_sym), and a second pass on M_sym - lambda_min I (spectrum >= 0) finds lambda_max
-            neg = lam_dom < 0
-            if bool(neg.any()):
-                shift = torch.where(neg, lam_dom, torch.zeros_like(lam_dom)).reshape(-1, 1)
-                _, v_max = power_iteration(lambda u: m_sym(u) - shift * u, torch.randn_like(x), num_power_iterations)
-                v = torch.where(neg.reshape(-1, 1), v_max, v)
-            lam = a + b * rayleigh_quotient(x0_fn, x, v)
-        return step_map_hinge(lam, beta), lam.detach()
-
-    # Frobenius family
-    fn = eps_fn if contraction_type == "frobenius" else x0_fn
-    if exact:
-        jac_sym = symmetrize(batched_jacobian(fn, x))
-        with torch.no_grad():
-            lam = lambda_max_exact(jac_sym)
-        loss = shifted_frobenius(jac_sym, beta) if contraction_type == "frobenius" else mean_squared_frobenius(jac_sym, beta)
-        return loss, lam
-    matvec = sym_matvec(fn, x)
-    sq = hutchinson_sq_frobenius(lambda v: matvec(v) + beta * v, x, num_probes)
-    lam, _ = power_iteration(matvec, torch.randn_like(x), num_power_iterations)
-    loss = torch.sqrt(sq.clamp_min(1e-12)) if contraction_type == "frobenius" else sq / d ** 2
-    return loss, lam
+    exact = config.estimator == "exact" or (config.estimator == "auto" and noisy_action.shape[-1] <= AUTO_EXACT_MAX_DIM)
+    if noisy_action.shape[0] % chain_length:
+        raise ValueError(f"{noisy_action.shape[0]} points do not split into trajectories of {chain_length} steps")
+    t = torch.as_tensor(t, dtype=noisy_action.dtype, device=noisy_action.device).reshape(-1)
+    if t.numel() == 1:
+        t = t.expand(noisy_action.shape[0])
+    inputs = PenaltyInputs(eps_fn, noisy_action, t, schedule, config, exact, step_a, step_b, int(chain_length))
+    return PENALTIES[config.type](inputs)

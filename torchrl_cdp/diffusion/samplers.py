@@ -41,6 +41,8 @@ __all__ = [
     "SAMPLERS",
     "get_sampler",
     "step_map_coefficients",
+    "STEP_COEFFICIENTS",
+    "solver_step_coefficients",
 ]
 
 X0Fn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -224,6 +226,73 @@ def step_map_coefficients(schedule: VPSchedule, t: torch.Tensor, s: torch.Tensor
     a = schedule.sigma(s) / schedule.sigma(t)
     b = -schedule.alpha(s) * torch.expm1(-(schedule.log_snr(s) - schedule.log_snr(t)))
     return a, b
+
+
+# --- Jacobians of the steps each sampler takes ------------------------------------------------------
+# Every sampler step is affine in the current state and its prediction:
+#   x_{i+1} = a_i x_i + b_i x0_hat(x_i, t_i) + (terms that do not depend on x_i),
+# so the Jacobian of step i with respect to x_i is ``a_i I + b_i J_x0(x_i, t_i)``. The functions below
+# return ``(a, b)`` for every step of a grid ``ts`` (shape ``[len(ts) - 1]``), with the same
+# formulas as the samplers above; test/test_step_coefficients.py checks each against finite
+# differences of the real sampler step, for every solver and spacing.
+
+def _ddim_coefficients(ts, schedule):
+    alphas, sigmas = schedule.alpha(ts), schedule.sigma(ts)
+    a = sigmas[1:] / sigmas[:-1]
+    return a, alphas[1:] - a * alphas[:-1]
+
+
+def _dpmsolver_2m_coefficients(ts, schedule):
+    # x_{i+1} = (sigma_{i+1}/sigma_i) x_i - alpha_{i+1} expm1(-h_i) D_i, D_i = (1 + 1/(2r)) x0_i - 1/(2r) x0_{i-1}:
+    # the previous prediction x0_{i-1} is a function of x_{i-1}, not of x_i
+    alphas, sigmas, lams = schedule.alpha(ts), schedule.sigma(ts), schedule.log_snr(ts)
+    h = lams[1:] - lams[:-1]
+    a = sigmas[1:] / sigmas[:-1]
+    b = -alphas[1:] * torch.expm1(-h)
+    cur = torch.ones_like(b)
+    cur[1:] = 1 + 1 / (2 * (h[:-1] / h[1:]))
+    return a, b * cur
+
+
+def _ddpm_coefficients(ts, schedule):
+    # the mean of q(x_s | x_t, x0_hat); the noise added at a step does not depend on x_t
+    alphas, sigmas = schedule.alpha(ts), schedule.sigma(ts)
+    a_t, s_t, a_s, s_s = alphas[:-1], sigmas[:-1], alphas[1:], sigmas[1:]
+    a_ts = a_t / a_s
+    var_ts = s_t ** 2 - a_ts ** 2 * s_s ** 2
+    return a_ts * s_s ** 2 / s_t ** 2, a_s * var_ts / s_t ** 2
+
+
+def _euler_coefficients(ts, schedule):
+    # x + dt (f x + h eps), eps = (x - alpha x0) / sigma
+    t, dt = ts[:-1], ts[1:] - ts[:-1]
+    f, h, alpha, sigma = schedule.f(t), schedule.h(t), schedule.alpha(t), schedule.sigma(t)
+    return 1 + dt * (f + h / sigma), -dt * h * alpha / sigma
+
+
+STEP_COEFFICIENTS = {
+    "dpmsolver++_2m": _dpmsolver_2m_coefficients,
+    "ddim": _ddim_coefficients,
+    "ddpm": _ddpm_coefficients,
+    "euler": _euler_coefficients,
+}
+
+
+def solver_step_coefficients(solver: str, ts: torch.Tensor, schedule: VPSchedule):
+    """``(a, b)``, each ``[len(ts) - 1]``: the Jacobian of step ``i`` of ``solver`` on the grid ``ts`` with
+    respect to its state is ``a_i I + b_i J_x0(x_i, ts[i])`` (DDPM: of its mean map).
+
+    Example:
+        >>> import torch
+        >>> from torchrl_cdp.diffusion import make_schedule, solver_step_coefficients
+        >>> sched = make_schedule("linear")
+        >>> a, b = solver_step_coefficients("ddim", sched.time_grid(5), sched)
+        >>> a.shape, bool((a < 1).all()), bool((b > 0).all())
+        (torch.Size([5]), True, True)
+    """
+    get_sampler(solver)  # the name's error message
+    _check_grid(ts)
+    return STEP_COEFFICIENTS[solver](ts, schedule)
 
 
 SAMPLERS = {

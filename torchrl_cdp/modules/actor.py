@@ -49,7 +49,7 @@ from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from ..diffusion.samplers import clipped, diffusion_x_steps, eps_from_x0, get_sampler
+from ..diffusion.samplers import clipped, diffusion_x_steps, eps_from_x0, get_sampler, solver_step_coefficients
 from ..diffusion.schedules import VPSchedule, make_schedule
 from ..nn.denoisers import make_denoiser
 
@@ -325,6 +325,44 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         shape = tuple(batch) + ((num_samples,) if num_samples is not None else ()) + self.action_shape
         x = x.reshape(shape)
         return (x, traj) if return_trajectory else x
+
+    def sampler_steps(self, num_steps: int | None = None, solver: str | None = None, *, dtype=torch.float32,
+                      device=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every step :meth:`sample` takes, as ``(times, a, b)`` (each ``[M]``): step ``i`` starts at
+        ``times[i]`` and its Jacobian with respect to its state is ``a_i I + b_i J_x0(x_i, times[i])``.
+
+        ``M = num_steps + num_extra_steps``: the solver's steps on its grid (its spacing; DPM-Solver++(2M)'s
+        multistep coefficient on the current prediction; DDPM's mean map), then DBC's Diffusion-X steps
+        ``x <- x0_hat(x, t_end)`` (``a = 0``, ``b = 1``). The contraction penalties of
+        :mod:`torchrl_cdp.contraction` take their step maps from here, so they bound the steps the
+        sampler actually takes. Clipping of the prediction (``clip_denoised``) is not in ``b``; it only
+        lowers the Jacobian where it acts."""
+        solver = solver or self.solver
+        ts = self._time_grid(self.num_steps if num_steps is None else num_steps, dtype, device)
+        a, b = solver_step_coefficients(solver, ts, self.schedule)
+        times = ts[:-1]
+        if self.num_extra_steps:
+            n = self.num_extra_steps
+            times = torch.cat([times, ts[-1:].expand(n)])
+            a = torch.cat([a, a.new_zeros(n)])
+            b = torch.cat([b, b.new_ones(n)])
+        return times, a, b
+
+    def sampler_states(self, cond: torch.Tensor | None, noise: torch.Tensor, *, num_steps: int | None = None,
+                       solver: str | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The states ``[M, B, D]`` at which each step of :meth:`sampler_steps` is taken, from the initial
+        latents ``noise`` ``[B, D]`` and encoded conditions ``cond`` ``[B, C]`` (no gradient)."""
+        solver = solver or self.solver
+        ts = self._time_grid(self.num_steps if num_steps is None else num_steps, noise.dtype, noise.device)
+        x0_fn = self.x0_fn(cond)
+        extra = {"generator": generator, "noise": True} if solver == "ddpm" else {}
+        with torch.no_grad():
+            x, traj = get_sampler(solver)(x0_fn, noise, ts, self.schedule, return_trajectory=True, **extra)
+            states = [traj.xs[:-1]]
+            for _ in range(self.num_extra_steps):
+                states.append(x.unsqueeze(0))
+                x = x0_fn(x, ts[-1].to(x.dtype).expand(x.shape[0]))
+        return torch.cat(states)
 
     def read_observation(self, tensordict: TensorDictBase) -> torch.Tensor | TensorDictBase | None:
         """What :meth:`sample` conditions on: the ``in_keys[0]`` entry, or ``tensordict.select(*in_keys)``

@@ -1,57 +1,16 @@
 """Pieces shared by the CDP losses: the denoising loss and the contraction term on one batch."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from tensordict import TensorDictBase
 
-from ..contraction.losses import (
-    AUTO_EXACT_MAX_DIM,
-    DEFAULT_CONTRACTION_TYPE,
-    check_contraction_args,
-    contraction_penalty,
-    penalty_times,
-)
+from ..contraction.config import ContractionConfig
+from ..contraction.losses import AUTO_EXACT_MAX_DIM, STEP_MAP_TYPES, contraction_penalty, penalty_times
 
-__all__ = ["ContractionSettings", "diffusion_loss", "contraction_term"]
+__all__ = ["ContractionConfig", "diffusion_loss", "contraction_term", "contraction_loss", "behaviour_cloning_terms"]
 
-
-@dataclass
-class ContractionSettings:
-    """The contraction knobs every CDP loss takes (paper Table 5 names in brackets).
-
-    Attributes:
-        coef: ``gamma``, the weight of the term; 0 computes no Jacobian at all.
-        threshold: ``beta`` (``contr_thr``).
-        contraction_type: penalty name, see :mod:`torchrl_cdp.contraction.losses`.
-        num_power_iterations: ``K`` (``num_pi``).
-        time_fraction: penalise the late ``fraction`` of diffusion time (``contr_steps``; 1 = all).
-        batch_size: penalise only the first ``batch_size`` samples of the batch (cost control).
-        estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
-        num_probes: Hutchinson probes for the matrix-free Frobenius estimators.
-        num_solver_steps: solver steps whose step map ``"step_map"`` bounds.
-    """
-
-    coef: float = 0.0
-    threshold: float = 0.1
-    contraction_type: str = DEFAULT_CONTRACTION_TYPE
-    num_power_iterations: int = 3
-    time_fraction: float = 1.0
-    batch_size: int | None = None
-    estimator: str = "auto"
-    num_probes: int = 1
-    num_solver_steps: int = 15
-
-    def __post_init__(self):
-        if not self.coef >= 0:
-            raise ValueError(f"contraction_coef must be >= 0, got {self.coef}")
-        check_contraction_args(self.contraction_type, self.threshold, self.num_power_iterations,
-                               self.estimator, self.num_probes)
-        if not 0.0 < self.time_fraction <= 1.0:
-            raise ValueError(f"contraction_time_fraction must be in (0, 1], got {self.time_fraction}")
-        if self.batch_size is not None and self.batch_size < 1:
-            raise ValueError(f"contraction_batch_size must be >= 1 or None, got {self.batch_size}")
+#: hinge penalties: a sample that meets the bound contributes exactly 0 to the loss and its gradient
+_HINGES = ("step_map", "step_norm", "chain")
 
 
 def _check_finite(name, x):
@@ -92,54 +51,93 @@ def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | Tens
     return loss.reshape(batch), flat, noise, t, cond
 
 
-def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond, settings: ContractionSettings):
-    """Per-sample contraction loss ``[b]`` and ``lambda_max`` ``[b]`` on the first ``settings.batch_size``
-    samples, at times mapped into the penalised window, with the same data and noise.
-
-    The ``step_map`` hinge with exact Jacobians (``d <= 16`` under ``"auto"``) is computed in two passes
-    on the CPU: ``lambda_max`` of every sample without a graph, then the differentiable term on the
-    samples that violate the bound only. The others contribute exactly 0 to the loss and to the
-    gradient either way, so the result is the same, and most samples satisfy the bound once the
-    sampler contracts (``benchmarks/bench_edp.py``). On other devices one pass is kept: the
-    selection would synchronise with the host every step.
-    """
-    b = flat.shape[0] if settings.batch_size is None else min(settings.batch_size, flat.shape[0])
-    flat, noise, t = flat[:b], noise[:b], t[:b]
-    cond = cond[:b] if cond is not None else None
-    tc = penalty_times(t, settings.time_fraction, actor.schedule.t_eps)
+def _penalty_points(actor, flat, noise, t, cond, config: ContractionConfig):
+    """Where the penalty is taken, with a leading sample dim: ``(x [b, m, D], times [b, m], a, b [b, m] or None,
+    cond [b, m, C] or None)``; ``m = 1`` except for ``chain`` (the steps of one sampler trajectory)."""
+    n = flat.shape[0] if config.batch_size is None else min(config.batch_size, flat.shape[0])
+    flat, noise, t = flat[:n], noise[:n], t[:n]
+    cond = cond[:n] if cond is not None else None
+    sched = actor.schedule
+    if config.type not in STEP_MAP_TYPES:
+        tc = penalty_times(t, config.time_fraction, sched.t_eps)
+        noisy, _ = actor.add_noise(flat, tc, noise)
+        return noisy.unsqueeze(1), tc.unsqueeze(1), None, None, None if cond is None else cond.unsqueeze(1)
+    # the sampler's own steps, restricted to the late time_fraction of diffusion time (at least the last one)
+    times, a, b = actor.sampler_steps(dtype=flat.dtype, device=flat.device)
+    keep = times <= sched.t_eps + config.time_fraction * (sched.t_max - sched.t_eps)
+    keep[-1] = True
+    times, a, b = times[keep], a[keep], b[keep]
+    if config.type == "chain":
+        # trajectories of the sampler from fresh initial noise, for the batch's conditions
+        states = actor.sampler_states(cond, torch.randn_like(flat))[keep]  # [m, n, D]
+        m = times.shape[0]
+        x = states.transpose(0, 1)
+        rep = lambda v: v.unsqueeze(0).expand(n, m)  # noqa: E731
+        return x, rep(times), rep(a), rep(b), None if cond is None else cond.unsqueeze(1).expand(n, m, cond.shape[-1])
+    # one step per sample, drawn among the kept steps, at a point of the forward process at its time
+    idx = torch.randint(times.shape[0], (n,), device=flat.device)
+    tc = times[idx]
     noisy, _ = actor.add_noise(flat, tc, noise)
+    return (noisy.unsqueeze(1), tc.unsqueeze(1), a[idx].unsqueeze(1), b[idx].unsqueeze(1),
+            None if cond is None else cond.unsqueeze(1))
 
-    def penalty(x, times, condition):
-        return contraction_penalty(
-            lambda a: actor.eps_from_condition(a, times, condition), x, times, actor.schedule,
-            contraction_type=settings.contraction_type, threshold=settings.threshold,
-            num_power_iterations=settings.num_power_iterations, estimator=settings.estimator,
-            num_probes=settings.num_probes, num_solver_steps=settings.num_solver_steps,
-        )
 
-    exact = settings.estimator == "exact" or (settings.estimator == "auto" and noisy.shape[-1] <= AUTO_EXACT_MAX_DIM)
-    if not (settings.contraction_type == "step_map" and exact and torch.is_grad_enabled()
-            and noisy.device.type == "cpu"):
-        return penalty(noisy, tc, cond)
+def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond, config: ContractionConfig):
+    """Per-sample contraction loss ``[b]`` and its detached norm estimate ``[b]`` on the first
+    ``config.batch_size`` samples of a batch (flattened actions ``flat``, their ``noise`` and times ``t``
+    from :func:`diffusion_loss`, encoded conditions ``cond``).
+
+    Where the Jacobian is taken depends on the penalty: the paper's and the authors' forms at the
+    batch's own noisy actions, times mapped into the penalised window; the step-map forms at the same
+    data and noise, but at the time of a step of the actor's sampler drawn among its steps in the window
+    (:meth:`~torchrl_cdp.ContractiveDiffusionActor.sampler_steps`); ``chain`` along the sampler's own
+    trajectories from fresh noise, every step in the window. The Jacobian is in the noisy action only
+    (conditions held fixed), while the parameters, encoder's included, get the gradient.
+
+    The hinge penalties with exact Jacobians (``d <= 16`` under ``"auto"``) are computed in two passes on
+    the CPU: every sample without a graph, then the differentiable term on the samples that violate the
+    bound only. The others contribute exactly 0 to the loss and to the gradient either way, so the result
+    is the same (tested), and most samples satisfy the bound once the sampler contracts. On other devices
+    one pass is kept: the selection would synchronise with the host every step.
+    """
+    config = ContractionConfig.coerce(config)
+    x, times, a, b, c = _penalty_points(actor, flat, noise, t, cond, config)
+    m = x.shape[1]
+
+    def penalty(sel=None):
+        pick = (lambda v: v) if sel is None else (lambda v: v[sel])  # noqa: E731
+        xs, ts = pick(x).reshape(-1, x.shape[-1]), pick(times).reshape(-1)
+        cs = None if c is None else pick(c).reshape(-1, c.shape[-1])
+        extra = {} if a is None else {"step_a": pick(a).reshape(-1), "step_b": pick(b).reshape(-1), "chain_length": m}
+        return contraction_penalty(lambda u: actor.eps_from_condition(u, ts, cs), xs, ts, actor.schedule, config,
+                                   **extra)
+
+    exact = config.estimator == "exact" or (config.estimator == "auto" and x.shape[-1] <= AUTO_EXACT_MAX_DIM)
+    if not (config.type in _HINGES and exact and torch.is_grad_enabled() and x.device.type == "cpu"):
+        return penalty()
     with torch.no_grad():
-        hinge, lam = penalty(noisy, tc, cond)
+        hinge, lam = penalty()
     active = (hinge > 0).nonzero().squeeze(-1)
     out = torch.zeros_like(hinge)
     if active.numel():
-        sub_cond = cond[active] if cond is not None else None
-        sub_hinge, _ = penalty(noisy[active], tc[active], sub_cond)
-        out = out.index_put((active,), sub_hinge)
+        out = out.index_put((active,), penalty(active)[0])
     return out, lam
 
 
-def behaviour_cloning_terms(actor, action: torch.Tensor, observation, settings: ContractionSettings):
+def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond):
+    """The one way a loss adds the contraction term to an actor objective: ``(config.coef * mean(L_c)``,
+    detached mean norm estimate, detached mean unweighted penalty``)``; without contraction (``coef = 0``)
+    ``(0, NaN, NaN)`` and no Jacobian is computed. Call it with the actor's parameters in place."""
+    if not config.enabled:
+        nan = torch.full((), float("nan"), device=flat.device)
+        return torch.zeros((), device=flat.device, dtype=flat.dtype), nan, nan
+    penalty, lam = contraction_term(actor, flat, noise, t, cond, config)
+    return config.coef * penalty.mean(), lam.detach().mean(), penalty.detach().mean()
+
+
+def behaviour_cloning_terms(actor, action: torch.Tensor, observation, config: ContractionConfig):
     """The actor objective of :class:`~torchrl_cdp.DBCLoss` and :class:`~torchrl_cdp.objectives.IDQLLoss`:
-    per-sample diffusion loss ``[*B]``, ``settings.coef * mean(L_c)`` (a scalar, 0 without contraction),
-    and the detached means of ``lambda_max`` and of the penalty (NaN without contraction). Call it with
-    the actor's parameters in place (``params.to_module(actor)``)."""
+    per-sample diffusion loss ``[*B]`` and :func:`contraction_loss` on the same data and noise. Call it
+    with the actor's parameters in place (``params.to_module(actor)``)."""
     loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
-    if settings.coef > 0:
-        penalty, lam = contraction_term(actor, flat, noise, t, cond, settings)
-        return loss_diff, settings.coef * penalty.mean(), lam.detach().mean(), penalty.detach().mean()
-    nan = torch.full((), float("nan"), device=flat.device)
-    return loss_diff, torch.zeros((), device=flat.device, dtype=flat.dtype), nan, nan
+    return (loss_diff, *contraction_loss(actor, config, flat, noise, t, cond))

@@ -9,28 +9,21 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
-from .common import ContractionSettings, behaviour_cloning_terms
+from ..contraction.config import ContractionConfig
+from .common import behaviour_cloning_terms
 
 __all__ = ["DBCLoss"]
 
 
 class DBCLoss(LossModule):
-    """Denoising loss plus ``contraction_coef * L_c`` (paper eq. 8) for a :class:`ContractiveDiffusionActor`.
+    """Denoising loss plus ``gamma * L_c`` (paper eq. 8) for a :class:`ContractiveDiffusionActor`.
 
     Args:
         actor_network: the :class:`~torchrl_cdp.ContractiveDiffusionActor` to train.
 
     Keyword Args:
-        contraction_coef: ``gamma`` (0 = plain DBC; no Jacobian is computed).
-        contraction_threshold: ``beta``.
-        contraction_type: one of :data:`torchrl_cdp.contraction.CONTRACTION_TYPES`
-            (default :data:`~torchrl_cdp.contraction.DEFAULT_CONTRACTION_TYPE`).
-        num_power_iterations: power-iteration count of the eigen variants.
-        contraction_time_fraction: penalise the late fraction of diffusion time (1 = all).
-        contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
-        contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
-        num_probes: probes of the matrix-free Frobenius estimator.
+        contraction: the contraction term, a :class:`~torchrl_cdp.contraction.ContractionConfig` or a
+            mapping of its fields (``None``, the default, or ``coef = 0``: plain DBC, no Jacobian computed).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks in the input are honoured
             as in every TorchRL loss (:attr:`loss_mask_key`).
 
@@ -40,7 +33,7 @@ class DBCLoss(LossModule):
     ``tensor_keys.observation``, and :attr:`in_keys` lists them.
 
     Returns (``forward``): a TensorDict with ``loss_diffusion``, ``loss_contraction`` (already
-    multiplied by ``contraction_coef``) and detached diagnostics ``lambda_max`` (mean of the
+    multiplied by ``contraction.coef``) and detached diagnostics ``lambda_max`` (mean of the
     penalised operator's ``lambda_max``; NaN when the coefficient is 0) and
     ``contraction_violation`` (mean unweighted penalty).
 
@@ -49,7 +42,7 @@ class DBCLoss(LossModule):
         >>> from tensordict import TensorDict
         >>> from torchrl_cdp import ContractiveDiffusionActor, DBCLoss
         >>> actor = ContractiveDiffusionActor(action_dim=2, obs_dim=3)
-        >>> loss_fn = DBCLoss(actor, contraction_coef=1.0)
+        >>> loss_fn = DBCLoss(actor, contraction={"coef": 1.0})
         >>> batch = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2)}, [8])
         >>> out = loss_fn(batch)
         >>> (out["loss_diffusion"] + out["loss_contraction"]).backward()
@@ -76,20 +69,12 @@ class DBCLoss(LossModule):
     target_actor_network_params: TensorDictParams
     out_keys = ["loss_diffusion", "loss_contraction", "lambda_max", "contraction_violation"]
 
-    def __init__(self, actor_network, *, contraction_coef: float = 0.0, contraction_threshold: float = 0.1,
-                 contraction_type: str = DEFAULT_CONTRACTION_TYPE, num_power_iterations: int = 3,
-                 contraction_time_fraction: float = 1.0, contraction_batch_size: int | None = None,
-                 contraction_estimator: str = "auto", num_probes: int = 1, reduction: str = "mean"):
+    def __init__(self, actor_network, *, contraction: ContractionConfig | dict | None = None, reduction: str = "mean"):
         self._in_keys = None
         super().__init__()
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
-        self.contraction = ContractionSettings(
-            coef=float(contraction_coef), threshold=float(contraction_threshold), contraction_type=contraction_type,
-            num_power_iterations=int(num_power_iterations), time_fraction=float(contraction_time_fraction),
-            batch_size=contraction_batch_size, estimator=contraction_estimator, num_probes=int(num_probes),
-            num_solver_steps=getattr(actor_network, "num_steps", 15),
-        )
+        self.contraction = ContractionConfig.coerce(contraction)
         self.convert_to_functional(actor_network, "actor_network")
         self.reduction = reduction
 

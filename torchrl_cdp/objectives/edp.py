@@ -24,8 +24,8 @@ from torchrl.objectives.utils import (
 )
 from torchrl.objectives.value import ValueEstimatorBase
 
-from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
-from .common import ContractionSettings, _check_finite, contraction_term, diffusion_loss
+from ..contraction.config import ContractionConfig
+from .common import _check_finite, contraction_loss, diffusion_loss
 
 __all__ = ["EDPLoss"]
 
@@ -50,12 +50,12 @@ class EDPLoss(LossModule):
 
     Actor (:meth:`actor_loss`), per sample, Q networks frozen::
 
-        L_actor = L_diffusion + eta * (-Q1(s, a0) / mean|Q2(s, a0)|.detach()) + contraction_coef * L_c
+        L_actor = L_diffusion + eta * (-Q1(s, a0) / mean|Q2(s, a0)|.detach()) + gamma * L_c
 
     With ``action_approximation=True`` (EDP), ``a0 = clip(actor.denoise(a_t, t, s))`` with ``a_t`` a
     freshly noised dataset action (one network call, no chain), and ``L_c`` is taken on those same
-    ``(a, noise, t)`` with ``t`` mapped into the late ``contraction_time_fraction`` of diffusion time (the
-    authors penalise ``t < 10%`` on these q-branch inputs). With ``False`` (Diffusion-QL), ``a0`` comes
+    ``(a, noise, t)`` with ``t`` in the late ``contraction.time_fraction`` of diffusion time (the
+    authors penalise ``t < 10%`` on these q-branch inputs: pass ``time_fraction=0.1``). With ``False`` (Diffusion-QL), ``a0`` comes
     from the actor's full sampling chain under ``ExplorationType.RANDOM``, with the gradient through
     every solver step, and ``L_c`` is taken on the diffusion-loss inputs.
 
@@ -78,15 +78,10 @@ class EDPLoss(LossModule):
         num_qvalue_nets: ensemble size (2 = twin Q). With 1, ``Q2`` in the actor term is ``Q1``.
         eta: weight of the Q-term (METHOD.md section 5: MuJoCo 1, AntMaze 2-4.5, Kitchen 0.005).
         action_approximation: ``True`` for EDP's one-step ``a0``, ``False`` for Diffusion-QL's chain.
-        contraction_coef: ``gamma`` (0 = plain EDP; no Jacobian is computed).
-        contraction_threshold: ``beta``.
-        contraction_type: one of :data:`torchrl_cdp.contraction.CONTRACTION_TYPES`.
-        num_power_iterations: power-iteration count of the eigen variants.
-        contraction_time_fraction: penalise the late fraction of diffusion time (default 0.1, the
-            authors' offline-RL setting; :class:`~torchrl_cdp.DBCLoss` defaults to 1).
-        contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
-        contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
-        num_probes: probes of the matrix-free Frobenius estimators.
+        contraction: the contraction term, a :class:`~torchrl_cdp.contraction.ContractionConfig` or a
+            mapping of its fields (``None``, the default, or ``coef = 0``: plain EDP, no Jacobian computed).
+            The authors' offline-RL setting penalises the late 10% of diffusion time
+            (``time_fraction=0.1``; the examples' offline presets set it).
         max_q_backup: take the maximum over ``num_target_actions`` next actions (AntMaze).
         num_target_actions: ``a'`` drawn per next state; default 10 with ``max_q_backup``, else 1.
         loss_function: critic distance, ``"l2"`` (default, EDP's MSE), ``"l1"`` or ``"smooth_l1"``.
@@ -124,7 +119,8 @@ class EDPLoss(LossModule):
         >>> from torchrl_cdp.modules import make_qvalue_network
         >>> from torchrl_cdp.objectives import EDPLoss
         >>> actor = ContractiveDiffusionActor(2, 3, num_steps=3, action_low=-1.0, action_high=1.0)
-        >>> loss_fn = EDPLoss(actor, make_qvalue_network(3, 2, hidden_dim=32), contraction_coef=0.1)
+        >>> loss_fn = EDPLoss(actor, make_qvalue_network(3, 2, hidden_dim=32),
+        ...                   contraction={"coef": 0.1, "time_fraction": 0.1})
         >>> updater = SoftUpdate(loss_fn, tau=0.005)
         >>> n = 8
         >>> batch = TensorDict({
@@ -180,11 +176,8 @@ class EDPLoss(LossModule):
     target_qvalue_network_params: TensorDictParams
 
     def __init__(self, actor_network, qvalue_network, *, num_qvalue_nets: int = 2, eta: float = 1.0,
-                 action_approximation: bool = True, contraction_coef: float = 0.0,
-                 contraction_threshold: float = 0.1, contraction_type: str = DEFAULT_CONTRACTION_TYPE,
-                 num_power_iterations: int = 3, contraction_time_fraction: float = 0.1,
-                 contraction_batch_size: int | None = None, contraction_estimator: str = "auto",
-                 num_probes: int = 1, max_q_backup: bool = False, num_target_actions: int | None = None,
+                 action_approximation: bool = True, contraction: ContractionConfig | dict | None = None,
+                 max_q_backup: bool = False, num_target_actions: int | None = None,
                  loss_function: str = "l2", priority_key: str | None = None, separate_losses: bool = False,
                  reduction: str = "mean", deactivate_vmap: bool = False,
                  use_prioritized_weights: str | bool = "auto"):
@@ -210,12 +203,7 @@ class EDPLoss(LossModule):
         if q_action_dim is not None and q_action_dim != actor_network.action_numel:
             raise ValueError(f"qvalue_network takes actions of size {q_action_dim} but the actor's actions have "
                              f"shape {actor_network.action_shape} (size {actor_network.action_numel})")
-        self.contraction = ContractionSettings(
-            coef=float(contraction_coef), threshold=float(contraction_threshold), contraction_type=contraction_type,
-            num_power_iterations=int(num_power_iterations), time_fraction=float(contraction_time_fraction),
-            batch_size=contraction_batch_size, estimator=contraction_estimator, num_probes=int(num_probes),
-            num_solver_steps=getattr(actor_network, "num_steps", 15),
-        )
+        self.contraction = ContractionConfig.coerce(contraction)
         self._set_deprecated_ctor_keys(priority=priority_key)
         self.use_prioritized_weights = use_prioritized_weights
         self.deactivate_vmap = deactivate_vmap
@@ -356,7 +344,7 @@ class EDPLoss(LossModule):
     # --- losses --------------------------------------------------------------------------------
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """The actor objective ``L_diffusion + eta * q + contraction_coef * L_c`` (Q networks frozen).
+        """The actor objective ``L_diffusion + eta * q + gamma * L_c`` (Q networks frozen).
 
         Returns ``(loss_actor, metadata)`` with the detached ``loss_diffusion``, ``loss_contraction``,
         ``q_term``, ``q_mean``, ``lambda_max`` and ``contraction_violation``.
@@ -366,7 +354,6 @@ class EDPLoss(LossModule):
         weights = self._maybe_get_priority_weight(tensordict)
         action = tensordict.get(self.tensor_keys.action)
         observation = tensordict.get(self.tensor_keys.observation)
-        settings = self.contraction
         with self.actor_network_params.to_module(self.actor_network):
             actor = self.actor_network
             loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
@@ -383,13 +370,7 @@ class EDPLoss(LossModule):
                 with set_exploration_type(ExplorationType.RANDOM):
                     a0 = actor.sample(observation)
                 contraction_inputs = (flat, noise, t)
-            if settings.coef > 0:
-                penalty, lam = contraction_term(actor, *contraction_inputs, cond, settings)
-                loss_contr = settings.coef * penalty.mean()
-                lam_mean, violation = lam.detach().mean(), penalty.detach().mean()
-            else:
-                loss_contr = torch.zeros((), device=flat.device, dtype=flat.dtype)
-                lam_mean = violation = torch.full((), float("nan"), device=flat.device)
+            loss_contr, lam_mean, violation = contraction_loss(actor, self.contraction, *contraction_inputs, cond)
         a0 = a0.reshape(*loss_diff.shape, *actor.action_shape)
         q = self._q_values(tensordict, a0, self._cached_detach_qvalue_network_params)
         q1, q2 = q[0], q[min(1, self.num_qvalue_nets - 1)]

@@ -17,8 +17,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import IQLLoss
 from torchrl.objectives.utils import ValueEstimators
 
-from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
-from .common import ContractionSettings, _check_finite, behaviour_cloning_terms
+from ..contraction.config import ContractionConfig
+from .common import _check_finite, behaviour_cloning_terms
 
 __all__ = ["IDQLLoss"]
 
@@ -40,7 +40,7 @@ class IDQLLoss(IQLLoss):
 
     The actor (:meth:`actor_loss`) never sees the critic::
 
-        L_actor = L_diffusion(a | s) + contraction_coef * L_c
+        L_actor = L_diffusion(a | s) + gamma * L_c
 
     with the denoising loss and the contraction term computed exactly as
     :class:`~torchrl_cdp.DBCLoss` does (:func:`~torchrl_cdp.objectives.diffusion_loss`,
@@ -66,14 +66,8 @@ class IDQLLoss(IQLLoss):
         num_qvalue_nets: ensemble size (2 = twin Q).
         expectile: ``tau`` in (0, 1) of the value loss (IDQL: 0.7 locomotion, 0.9 AntMaze).
         loss_function: critic distance, ``"l2"`` (default; IDQL's MSE), ``"l1"`` or ``"smooth_l1"``.
-        contraction_coef: ``gamma`` (0 = plain IDQL; no Jacobian is computed).
-        contraction_type: one of :data:`torchrl_cdp.contraction.CONTRACTION_TYPES`.
-        contraction_threshold: ``beta``.
-        contraction_time_fraction: penalise the late fraction of diffusion time (1 = all, as DBC).
-        num_power_iterations: power-iteration count of the eigen variants.
-        contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
-        contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
-        num_probes: probes of the matrix-free Frobenius estimators.
+        contraction: the contraction term, a :class:`~torchrl_cdp.contraction.ContractionConfig` or a
+            mapping of its fields (``None``, the default, or ``coef = 0``: plain IDQL, no Jacobian computed).
         separate_losses: parameters the critic shares with the actor are trained by the actor loss only.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks (:attr:`loss_mask_key`) are
             honoured as in every TorchRL loss.
@@ -97,7 +91,7 @@ class IDQLLoss(IQLLoss):
         >>> from torchrl_cdp.objectives.idql import IDQLLoss
         >>> actor = ContractiveDiffusionActor(2, 3, num_steps=5, action_low=-1.0, action_high=1.0)
         >>> loss_fn = IDQLLoss(actor, make_qvalue_network(3, 2, hidden_dim=32), make_value_network(3, hidden_dim=32),
-        ...                    expectile=0.7, contraction_coef=0.1)
+        ...                    expectile=0.7, contraction={"coef": 0.1})
         >>> updater = SoftUpdate(loss_fn, tau=0.005)
         >>> n = 8
         >>> batch = TensorDict({
@@ -146,11 +140,8 @@ class IDQLLoss(IQLLoss):
     target_actor_network_params: TensorDictParams
 
     def __init__(self, actor_network, qvalue_network, value_network, *, num_qvalue_nets: int = 2,
-                 expectile: float = 0.7, loss_function: str = "l2", contraction_coef: float = 0.0,
-                 contraction_type: str = DEFAULT_CONTRACTION_TYPE, contraction_threshold: float = 0.1,
-                 contraction_time_fraction: float = 1.0, num_power_iterations: int = 3,
-                 contraction_batch_size: int | None = None, contraction_estimator: str = "auto",
-                 num_probes: int = 1, separate_losses: bool = False, reduction: str = "mean",
+                 expectile: float = 0.7, loss_function: str = "l2",
+                 contraction: ContractionConfig | dict | None = None, separate_losses: bool = False, reduction: str = "mean",
                  deactivate_vmap: bool = False):
         for attr in ("sample", "encode", "action_shape", "schedule"):
             if not hasattr(actor_network, attr):
@@ -170,12 +161,7 @@ class IDQLLoss(IQLLoss):
         if q_action_dim is not None and q_action_dim != actor_network.action_numel:
             raise ValueError(f"qvalue_network takes actions of size {q_action_dim} but the actor's actions have "
                              f"shape {actor_network.action_shape} (size {actor_network.action_numel})")
-        contraction = ContractionSettings(
-            coef=float(contraction_coef), threshold=float(contraction_threshold), contraction_type=contraction_type,
-            num_power_iterations=int(num_power_iterations), time_fraction=float(contraction_time_fraction),
-            batch_size=contraction_batch_size, estimator=contraction_estimator, num_probes=int(num_probes),
-            num_solver_steps=getattr(actor_network, "num_steps", 15),
-        )
+        contraction = ContractionConfig.coerce(contraction)
         super().__init__(actor_network, qvalue_network, value_network, num_qvalue_nets=num_qvalue_nets,
                          loss_function=loss_function, expectile=float(expectile), separate_losses=separate_losses,
                          reduction=reduction, deactivate_vmap=deactivate_vmap, scalar_output_mode="exclude")
@@ -234,7 +220,7 @@ class IDQLLoss(IQLLoss):
     # --- losses --------------------------------------------------------------------------------
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """Diffusion behaviour cloning of the dataset action plus ``contraction_coef * L_c``, as in
+        """Diffusion behaviour cloning of the dataset action plus ``gamma * L_c``, as in
         :class:`~torchrl_cdp.DBCLoss`; the critic is not involved.
 
         Returns ``(loss_actor, metadata)`` with the detached ``loss_diffusion``, ``loss_contraction``,
