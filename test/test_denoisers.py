@@ -87,7 +87,7 @@ def test_bad_shapes_raise(name):
 
 
 def test_residual_mlp_size_at_robomimic_dims():
-    # DBC's PearceMlp is "about 0.8M parameters" (METHOD.md section 5); action 7, obs 19 x history 2
+    # DBC's PearceMlp is "about 0.8M parameters" (docs/method.md, 'Baseline settings'); action 7, obs 19 x history 2
     net = ResidualMLPDenoiser(action_dim=7, cond_dim=38)
     n = sum(p.numel() for p in net.parameters())
     assert 0.6e6 < n < 1.0e6, n

@@ -1,4 +1,4 @@
-"""Samplers on a 2-D Gaussian target with the exact data prediction (METHOD.md section 1).
+"""Samplers on a 2-D Gaussian target with the exact data prediction (docs/method.md, 'The diffusion core').
 
 For data ``x0 ~ N(mu, diag(s^2))`` the posterior mean is closed form,
 ``E[x0 | x_t] = mu + alpha s^2 / (alpha^2 s^2 + sigma^2) (x_t - alpha mu)``, and the exact
@@ -85,7 +85,7 @@ def test_dpmsolver_15_logsnr_steps_match_target(name, noise):
 
 @pytest.mark.parametrize("name", ["linear", "cosine"])
 def test_logsnr_spacing_beats_uniform_at_15_steps(name, noise):
-    # METHOD.md: 30% std error with 15 uniform-t steps against 2.5% with log-SNR spacing (linear)
+    # docs/method.md, 'Time grid': 30% std error with 15 uniform-t steps against 2.5% with log-SNR spacing (linear)
     sched = make_schedule(name)
     err_logsnr, _ = moment_errors(run("dpmsolver++_2m", sched, noise, 15, "logsnr"), sched)
     err_uniform, _ = moment_errors(run("dpmsolver++_2m", sched, noise, 15, "uniform"), sched)

@@ -1,4 +1,4 @@
-"""VP schedules against their closed forms (METHOD.md section 1) and finite differences, in float64."""
+"""VP schedules against their closed forms (docs/method.md, 'The diffusion core') and finite differences, in float64."""
 import math
 
 import pytest

@@ -18,7 +18,7 @@ TABLE6 = {
     "kitchen_partial": 100.0, "kitchen_mixed": 100.0, "kitchen_complete": 10.0,
     "antmaze_medium_play": 0.001, "antmaze_medium_diverse": 0.001,
 }
-ETA = {"kitchen": 0.005, "antmaze_medium_play": 2.0, "antmaze_medium_diverse": 3.0}  # MuJoCo: 1 (METHOD.md 5)
+ETA = {"kitchen": 0.005, "antmaze_medium_play": 2.0, "antmaze_medium_diverse": 3.0}  # MuJoCo: 1 (docs/method.md, 'Baseline settings')
 # paper Table 2 (imitation entries) with Table 5's gammas: low-dim lift/can/square/transport 0.01/0.1/1.0/0.1,
 # image lift/can 0.01/0.001, the same gamma for the MLP and the DiT denoiser
 TABLE2_GAMMA = {

@@ -5,7 +5,7 @@
 # time) on locally generated scripted Lift demos (made on first use), a residual-MLP denoiser over a short
 # action chunk executed with a receding horizon, 2500 gradient steps, a few evaluation episodes in robosuite:
 # a few minutes, no network needed (measured: README.md beside this file). Keys marked "DBC:" / "DiT:" differ
-# from the paper's settings for that reason (DBC: METHOD.md section 5; DP / DBC-DiT: horizon 16, obs 2,
+# from the paper's settings for that reason (DBC: docs/method.md, 'Baseline settings'; DP / DBC-DiT: horizon 16, obs 2,
 # 8 executed); sota-check/run_dbc_cdp_<task>_<obs>_<denoiser>.sh runs the paper's settings on Robomimic's
 # datasets. Under torchrun the same script trains data-parallel (README.md beside this file).
 #

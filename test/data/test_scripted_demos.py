@@ -108,7 +108,7 @@ def test_robomimic_layout(lift_file):
                     assert demo[f"{group}/{key}"].dtype == np.float64
             for key in demo["obs"]:  # next_obs is obs shifted by one step
                 np.testing.assert_array_equal(demo[f"next_obs/{key}"][:-1], demo[f"obs/{key}"][1:])
-            assert sum(demo[f"obs/{key}"].shape[1] for key in LOWDIM_KEYS) == 19  # METHOD.md: lift obs dim 19
+            assert sum(demo[f"obs/{key}"].shape[1] for key in LOWDIM_KEYS) == 19  # docs/method.md, 'Baseline settings': lift obs dim 19
         assert data.attrs["total"] == total
         train, valid = f["mask/train"][()], f["mask/valid"][()]
         assert train.dtype.kind == "S" and valid.dtype.kind == "S"
@@ -185,7 +185,7 @@ def test_can_demo_succeeds_and_replays(tmp_path):
     with h5py.File(path, "r") as f:
         demo = f["data/demo_0"]
         assert json.loads(f["data"].attrs["env_args"])["env_name"] == "PickPlaceCan"
-        assert sum(demo[f"obs/{key}"].shape[1] for key in LOWDIM_KEYS) == 23  # METHOD.md: can obs dim 23
+        assert sum(demo[f"obs/{key}"].shape[1] for key in LOWDIM_KEYS) == 23  # docs/method.md, 'Baseline settings': can obs dim 23
         assert demo["rewards"][-1] == 1.0 and demo["dones"][-1] == 1
         # the first observation is complete: robosuite's reset observation has zeros in Can_to_robot0_eef_*
         assert np.abs(demo["obs/object"][0]).min() < np.abs(demo["obs/object"][0]).max()

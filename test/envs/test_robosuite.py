@@ -125,7 +125,7 @@ def test_observation_is_the_robosuite_concatenation(lift_env):
 
 @pytest.mark.parametrize(
     "task, obs_dim, object_dim, act_dim",
-    [("can", 23, 14, 7), ("square", 23, 14, 7), ("transport", 59, 41, 14)],  # METHOD.md section 5
+    [("can", 23, 14, 7), ("square", 23, 14, 7), ("transport", 59, 41, 14)],  # docs/method.md, 'Baseline settings'
 )
 def test_task_observation_dims(task, obs_dim, object_dim, act_dim):
     env = make_robomimic_env(task, seed=0)

@@ -23,7 +23,7 @@ def test_normalized_score_hand_numbers():
 
 
 def test_d4rl_table_matches_method_notes():
-    # d4rl/infos.py values, as in METHOD.md section 6
+    # d4rl/infos.py values, as in docs/method.md, 'Reference scores and datasets'
     assert D4RL_REF_SCORES == {
         "hopper": (-20.272305, 3234.3),
         "walker2d": (1.629008, 4592.3),

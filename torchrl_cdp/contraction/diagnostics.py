@@ -51,7 +51,7 @@ def sampler_sensitivity(sample_fn, z: torch.Tensor, num_iterations: int = 10) ->
 @torch.no_grad()
 def finite_difference_sensitivity(sample_fn, z: torch.Tensor, delta: float = 1e-2,
                                   generator: torch.Generator | None = None) -> torch.Tensor:
-    """``|a(z + delta u) - a(z)| / delta`` per sample for random unit ``u`` (METHOD.md section 4)."""
+    """``|a(z + delta u) - a(z)| / delta`` per sample for random unit ``u`` (docs/method.md, 'Measuring contraction')."""
     u = torch.randn(z.shape, generator=generator, dtype=z.dtype, device=z.device)
     u = u / u.norm(dim=-1, keepdim=True)
     return (sample_fn(z + delta * u) - sample_fn(z)).norm(dim=-1) / delta

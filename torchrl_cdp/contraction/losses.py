@@ -1,4 +1,4 @@
-"""Contraction penalties on the denoiser Jacobian (paper section 3.2, appendix E; METHOD.md sections 2-4).
+"""Contraction penalties on the denoiser Jacobian (paper section 3.2, appendix E; docs/method.md, 'Contraction losses').
 
 Each penalty is selected by name (``contraction_type``) and computed per sample by
 :func:`contraction_penalty` from an epsilon function ``eps_fn(a_t) -> eps_hat`` (time and
@@ -17,8 +17,8 @@ name              per-sample term                                               
 
 ``step_map`` bounds the Jacobian ``M`` of the solver's actual step ``x_t -> x_s`` (first order
 DPM-Solver++, i.e. DDIM, at the solver's log-SNR step): sampling runs from ``t = 1`` to ``0``,
-and there ``r I + c J_eps`` with ``c < 0`` expands when ``J_eps`` is pushed down (METHOD.md
-section 4), so the paper's forward-time bound does not make the sampler contract. Which one is
+and there ``r I + c J_eps`` with ``c < 0`` expands when ``J_eps`` is pushed down (docs/method.md,
+'Time direction'), so the paper's forward-time bound does not make the sampler contract. Which one is
 the package default is decided by the toy study (README, ``examples/toy_2d``).
 
 Example:

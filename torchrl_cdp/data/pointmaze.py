@@ -2,7 +2,7 @@
 
 The Minari hub hosts ``D4RL/pointmaze/{umaze,medium,large}-v2``, but downloading needs
 network access and ``huggingface_hub``. This module rebuilds equivalent datasets locally
-with the same recipe (METHOD.md section 7):
+with the same recipe (docs/method.md, 'Facts about the dependencies'):
 
 * collection env: gymnasium-robotics ``PointMaze_{UMaze,Medium,Large}-v3`` with
   ``continuing_task=True, reset_target=True``: the goal is resampled each time it is

@@ -96,7 +96,7 @@ __all__ = [
 
 # task name -> robosuite env name (the robomimic task names)
 ROBOMIMIC_TASKS: dict[str, str] = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
-# the paper's episode limits (METHOD.md section 5); also robosuite's ``horizon``
+# the paper's episode limits (docs/method.md, 'Baseline settings'); also robosuite's ``horizon``
 TASK_HORIZONS: dict[str, int] = {"lift": 400, "can": 400, "square": 500}
 CAMERA_NAMES: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
 # robosuite's collect_human_demonstrations ends a demo after 10 steps of success

@@ -4,8 +4,8 @@ Every function takes a flat TensorDict of transitions with batch size ``[N]`` (k
 ``observation``, ``action``, ``("next", "observation")``, ``("next", "reward")`` [N, 1],
 done flags [N, 1] and ``episode`` [N]) and returns a new one; inputs are never modified.
 
-Reward scaling per task family follows the CleanDiffuser EDP pipelines (METHOD.md
-section 5): MuJoCo ``r * 1000 / (max_return - min_return)`` over dataset episodes,
+Reward scaling per task family follows the CleanDiffuser EDP pipelines (docs/method.md,
+'Baseline settings'): MuJoCo ``r * 1000 / (max_return - min_return)`` over dataset episodes,
 AntMaze ``r - 1``, Kitchen and PointMaze raw.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Variance-preserving noise schedules in continuous time (METHOD.md section 1).
+"""Variance-preserving noise schedules in continuous time (docs/method.md, 'The diffusion core').
 
 The forward process is ``a_t = alpha_t a_0 + sigma_t eps`` with ``sigma_t = sqrt(1 - alpha_t^2)``
 for ``t`` in ``[t_eps, 1]``. Every quantity the samplers and the contraction losses need is a
@@ -94,8 +94,8 @@ class VPSchedule:
         """Decreasing times ``t_0 = t_start > ... > t_N = t_end`` for ``num_steps`` solver steps.
 
         ``spacing="logsnr"`` (default) is uniform in log-SNR as DPM-Solver recommends; with 15
-        steps it is an order of magnitude more accurate than ``"uniform"`` in ``t`` (METHOD.md
-        section 1, checked in ``test/test_samplers.py``).
+        steps it is an order of magnitude more accurate than ``"uniform"`` in ``t`` (docs/method.md,
+        'Time grid', checked in ``test/test_samplers.py``).
         """
         if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) or num_steps < 1:
             raise ValueError(f"num_steps must be an int >= 1, got {num_steps!r}")

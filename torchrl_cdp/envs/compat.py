@@ -1,4 +1,4 @@
-"""Run-time checks of the MuJoCo bindings the evaluation envs need (METHOD.md section 7).
+"""Run-time checks of the MuJoCo bindings the evaluation envs need (docs/method.md, 'Facts about the dependencies').
 
 mujoco 4.x breaks gymnasium-robotics FrankaKitchen (and robosuite 1.5): joint-type enums
 no longer compare equal to the numpy ints stored in ``MjModel.jnt_type`` inside a

@@ -97,7 +97,7 @@ class RobomimicTask:
     extra_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
 
-# evaluation limits from the paper (METHOD.md section 5): lift/can 400, square 500, transport 700
+# evaluation limits from the paper (docs/method.md, 'Baseline settings'): lift/can 400, square 500, transport 700
 ROBOMIMIC_TASKS: dict[str, RobomimicTask] = {
     "lift": RobomimicTask("Lift", 400),
     "can": RobomimicTask("PickPlaceCan", 400),

@@ -2,7 +2,7 @@
 
 :func:`make_qvalue_network` builds CleanDiffuser's / Diffusion-QL's critic (an MLP with LayerNorm and
 Mish) as a :class:`~torchrl.modules.ValueOperator`. :class:`QSelectionActor` is EDP's evaluation
-policy (METHOD.md section 5): ``N`` candidates per state from a
+policy (docs/method.md, 'Baseline settings'): ``N`` candidates per state from a
 :class:`~torchrl_cdp.ContractiveDiffusionActor`, scored by the minimum over the Q ensemble, one drawn
 with probabilities ``softmax(temperature * min Q)`` (or the best one).
 

@@ -5,7 +5,7 @@ projected to ``d_model`` and given a learned positional embedding. Every block i
 self-attention and an MLP whose LayerNorm shift/scale and residual gates are regressed from
 ``c = time embedding + condition embedding`` (adaLN); the gates and the output layer start at
 zero ("-Zero"), so an untrained network predicts exactly 0 and each block starts as the identity.
-DBC's DiT variant uses ``d_model=384, num_layers=6, num_heads=12`` (METHOD.md section 5,
+DBC's DiT variant uses ``d_model=384, num_layers=6, num_heads=12`` (docs/method.md, 'Baseline settings';
 :data:`DIT_PRESETS` ``"paper"``); ``"small"`` is the CPU preset of the tests and examples.
 
 Attention is written out (``softmax(q k^T / sqrt(d)) v``) rather than calling

@@ -1,6 +1,6 @@
 """``EDPLoss``: Efficient Diffusion Policy (Kang et al. 2023) and Diffusion-QL with the CDP contraction term.
 
-The TD3-style actor-critic of CleanDiffuser's EDP pipelines (METHOD.md section 5): twin Q networks
+The TD3-style actor-critic of CleanDiffuser's EDP pipelines (docs/method.md, 'Baseline settings'): twin Q networks
 trained on ``r + gamma * min_i Q_i'(s', a')`` with ``a'`` drawn by the target actor, and an actor
 trained on ``L_diffusion + eta * q + L_c``, with the Q-term on a one-step approximation of the
 clean action (EDP) or on a full sampling chain (Diffusion-QL).
@@ -40,7 +40,7 @@ def _clip(action: torch.Tensor, low: torch.Tensor | None, high: torch.Tensor | N
 
 
 def edp_q_term(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
-    """Per-sample ``-Q1(s, a0) / mean|Q2(s, a0)|.detach()``; its mean is EDP's Q-loss (METHOD.md section 5)."""
+    """Per-sample ``-Q1(s, a0) / mean|Q2(s, a0)|.detach()``; its mean is EDP's Q-loss (docs/method.md, 'Baseline settings')."""
     return -q1 / q2.abs().mean().detach()
 
 
@@ -76,7 +76,7 @@ class EDPLoss(LossModule):
 
     Keyword Args:
         num_qvalue_nets: ensemble size (2 = twin Q). With 1, ``Q2`` in the actor term is ``Q1``.
-        eta: weight of the Q-term (METHOD.md section 5: MuJoCo 1, AntMaze 2-4.5, Kitchen 0.005).
+        eta: weight of the Q-term (docs/method.md, 'Baseline settings': MuJoCo 1, AntMaze 2-4.5, Kitchen 0.005).
         action_approximation: ``True`` for EDP's one-step ``a0``, ``False`` for Diffusion-QL's chain.
         contraction_coef: ``gamma`` (0 = plain EDP; no Jacobian is computed).
         contraction_threshold: ``beta``.
