@@ -35,7 +35,7 @@ from torchrl_cdp.contraction import (
     symmetrize,
     vjp_batched,
 )
-from torchrl_cdp.diffusion import make_schedule, step_map_coefficients
+from torchrl_cdp.diffusion import make_schedule, solver_step_coefficients, step_map_coefficients
 
 
 
@@ -573,7 +573,7 @@ def small_actor():
 def test_lambda_profile_shapes_and_relations(small_actor):
     obs = torch.randn(2, 3, generator=torch.Generator().manual_seed(0))
     prof = lambda_profile(small_actor, obs, num_samples=5)
-    assert set(prof) == {"t", "lambda_eps", "ode_bound", "lambda_x0", "lambda_step"}
+    assert set(prof) == {"t", "lambda_eps", "ode_bound", "lambda_x0", "lambda_step", "sigma_step"}
     for v in prof.values():
         assert v.shape == (4, 10)
         assert torch.isfinite(v).all()
@@ -581,8 +581,11 @@ def test_lambda_profile_shapes_and_relations(small_actor):
     ts = sched.time_grid(4)
     torch.testing.assert_close(prof["t"][:, 0], ts[:-1])
     torch.testing.assert_close(prof["ode_bound"], sched.sigma(prof["t"]))
-    a, b = step_map_coefficients(sched, ts[:-1], ts[1:])
+    # the actor's own solver (DPM-Solver++(2M)): its multistep coefficients, not DDIM's
+    a, b = solver_step_coefficients(small_actor.solver, ts, sched)
     torch.testing.assert_close(prof["lambda_step"], a[:, None] + b[:, None] * prof["lambda_x0"])
+    ddim_a, ddim_b = step_map_coefficients(sched, ts[:-1], ts[1:])
+    assert not torch.allclose(b[1:], ddim_b[1:])
 
 
 def test_actor_sensitivity_runs(small_actor):
@@ -591,3 +594,40 @@ def test_actor_sensitivity_runs(small_actor):
                              generator=torch.Generator().manual_seed(1))
     assert sens.shape == (12,)
     assert torch.isfinite(sens).all() and (sens > 0).all()
+
+
+def test_lambda_profile_step_rows_use_the_samplers_own_steps():
+    torch.manual_seed(0)
+    actor = ContractiveDiffusionActor(2, 3, num_steps=4, solver="ddim", time_spacing="uniform",
+                                      denoiser_kwargs={"hidden_dim": 16})
+    obs = torch.randn(2, 3)
+    prof = lambda_profile(actor, obs, num_samples=3)
+    assert prof["sigma_step"].shape == (4, 6)
+    _, a, b = actor.sampler_steps()
+    torch.testing.assert_close(prof["lambda_step"], a[:, None] + b[:, None] * prof["lambda_x0"])
+    # the spectral norm bounds the symmetric part's largest eigenvalue
+    assert bool((prof["sigma_step"] >= prof["lambda_step"] - 1e-5).all())
+
+
+def test_evaluate_solver_swap_switches_and_restores():
+    from torchrl_cdp.contraction import SOLVER_SWAP_GRID, evaluate_solver_swap
+
+    actor = ContractiveDiffusionActor(2, 3, num_steps=7)
+    seen = []
+
+    def evaluate(a):
+        seen.append((a.solver, a.num_steps))
+        return {"steps_seen": torch.tensor(float(a.num_steps))}
+
+    rows = evaluate_solver_swap(actor, evaluate)
+    assert seen == list(SOLVER_SWAP_GRID) and [r["steps_seen"] for r in rows] == [n for _, n in SOLVER_SWAP_GRID]
+    assert (actor.solver, actor.num_steps) == ("dpmsolver++_2m", 7)
+    with pytest.raises(ValueError, match="unknown solver 'heun'"):
+        evaluate_solver_swap(actor, evaluate, [("ddim", 5), ("heun", 5)])
+
+    def fails(a):
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError):
+        evaluate_solver_swap(actor, fails, [("ddim", 3)])
+    assert (actor.solver, actor.num_steps) == ("dpmsolver++_2m", 7)

@@ -1,7 +1,9 @@
 """Contraction of the diffusion sampler: Jacobians, penalties and diagnostics (paper section 3)."""
 from .diagnostics import (
+    SOLVER_SWAP_GRID,
     action_spread,
     actor_sensitivity,
+    evaluate_solver_swap,
     finite_difference_sensitivity,
     lambda_profile,
     mode_statistics,
@@ -38,7 +40,7 @@ from .losses import (
 
 __all__ = [
     "CONTRACTION_TYPES", "ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS", "PENALTIES", "PenaltyInputs",
-    "STEP_MAP_TYPES", "action_spread", "actor_sensitivity", "chain_hinge", "register_penalty", "spectral_norm",
+    "SOLVER_SWAP_GRID", "STEP_MAP_TYPES", "action_spread", "evaluate_solver_swap", "actor_sensitivity", "chain_hinge", "register_penalty", "spectral_norm",
     "batched_jacobian", "contraction_penalty", "eigen_hinge",
     "finite_difference_sensitivity", "hutchinson_sq_frobenius", "jacobian_x0_from_eps", "jvp_batched",
     "lambda_max_exact", "lambda_profile", "mean_squared_frobenius", "mode_statistics", "penalty_times",

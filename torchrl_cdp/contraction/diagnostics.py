@@ -5,8 +5,10 @@
 - :func:`finite_difference_sensitivity`: ``|a_0(z + d) - a_0(z)| / |d|`` for small random ``d``.
 - :func:`action_spread` / :func:`mode_statistics`: spread of actions over initial-noise seeds for
   a fixed state, and (with known mode centres) coverage and within-mode spread.
-- :func:`lambda_profile`: ``lambda_max`` of ``J_eps_sym``, ``J_x0_sym`` and of the solver step
-  map along a sampling trajectory, beside the paper's bound ``-f(t)/h(t)``.
+- :func:`lambda_profile`: ``lambda_max`` of ``J_eps_sym``, ``J_x0_sym`` and of the solver's own step
+  maps (their symmetric part's ``lambda_max`` and their spectral norm) along a sampling trajectory,
+  beside the paper's bound ``-f(t)/h(t)``.
+- :func:`evaluate_solver_swap`: one trained actor evaluated with other solvers and step counts.
 
 Example:
     >>> import torch
@@ -21,12 +23,15 @@ from __future__ import annotations
 import torch
 from torch.func import jvp, vjp
 
-from ..diffusion.samplers import step_map_coefficients
 from .jacobian import batched_jacobian, lambda_max_exact, power_iteration, sym_matvec, symmetrize
-from .losses import AUTO_EXACT_MAX_DIM
+from .losses import AUTO_EXACT_MAX_DIM, spectral_norm
 
 __all__ = ["sampler_sensitivity", "finite_difference_sensitivity", "action_spread", "mode_statistics",
-           "lambda_profile", "actor_sensitivity"]
+           "lambda_profile", "actor_sensitivity", "evaluate_solver_swap", "SOLVER_SWAP_GRID"]
+
+#: solvers and step counts a policy trained with one sampler is evaluated with (DPM-Solver++ is the default)
+SOLVER_SWAP_GRID = (("dpmsolver++_2m", 5), ("dpmsolver++_2m", 10), ("dpmsolver++_2m", 15), ("dpmsolver++_2m", 50),
+                    ("ddim", 5), ("ddim", 10), ("euler", 10), ("ddpm", 100))
 
 
 def sampler_sensitivity(sample_fn, z: torch.Tensor, num_iterations: int = 10) -> torch.Tensor:
@@ -120,24 +125,60 @@ def lambda_profile(actor, observation: torch.Tensor, num_samples: int = 16, num_
 
     Returns a dict of ``[num_steps, S * N]`` tensors: ``t``, ``lambda_eps`` (of ``J_eps_sym``),
     ``ode_bound`` (``-f/h``: the paper's Theorem 3.1 asks ``lambda_eps < ode_bound``),
-    ``lambda_x0`` (of ``J_x0_sym``) and ``lambda_step`` (of the first-order step map ``M_sym``
-    to the next grid time: below 1 the step contracts).
+    ``lambda_x0`` (of ``J_x0_sym``), ``lambda_step`` (of ``M_sym``, ``M = a I + b J_x0`` the Jacobian of
+    the solver's own step, :meth:`~torchrl_cdp.ContractiveDiffusionActor.sampler_steps`) and
+    ``sigma_step`` (the spectral norm of ``M``: below 1 the step contracts every distance; their
+    product bounds the whole solver's sensitivity).
     """
     _, traj = actor.sample(observation, num_samples=num_samples, return_trajectory=True)
     cond, _ = actor.encode(observation)
     cond = cond.repeat_interleave(num_samples, dim=0) if cond is not None else None
     sched = actor.schedule
     exact = actor.action_numel <= AUTO_EXACT_MAX_DIM
-    rows = {k: [] for k in ("t", "lambda_eps", "ode_bound", "lambda_x0", "lambda_step")}
+    rows = {k: [] for k in ("t", "lambda_eps", "ode_bound", "lambda_x0", "lambda_step", "sigma_step")}
+    _, step_a, step_b = actor.sampler_steps(len(traj.ts) - 1, dtype=traj.xs.dtype, device=traj.xs.device)
     for i in range(len(traj.ts) - 1):
         x = traj.xs[i]
         t = traj.ts[i].expand(x.shape[0])
         lam_eps = _lam_max(lambda a: actor.eps_from_condition(a, t, cond), x, exact, num_iterations)
         lam_x0 = _lam_max(lambda a: actor.x0_from_condition(a, t, cond), x, exact, num_iterations)
-        a, b = step_map_coefficients(sched, t, traj.ts[i + 1].expand(x.shape[0]))
+        a, b = step_a[i].expand(x.shape[0]), step_b[i].expand(x.shape[0])
+        with torch.enable_grad():
+            sigma = spectral_norm(lambda u: actor.x0_from_condition(u, t, cond), x, a, b, exact=exact,
+                                  num_power_iterations=num_iterations).detach()
         rows["t"].append(t)
         rows["lambda_eps"].append(lam_eps)
         rows["ode_bound"].append(-sched.f(t) / sched.h(t))
         rows["lambda_x0"].append(lam_x0)
         rows["lambda_step"].append(a + b * lam_x0)
+        rows["sigma_step"].append(sigma)
     return {k: torch.stack(v) for k, v in rows.items()}
+
+
+def evaluate_solver_swap(actor, evaluate, grid=SOLVER_SWAP_GRID, *, progress: bool = False) -> list[dict]:
+    """``evaluate(actor)`` (a dict of metrics) with the actor switched to each ``(solver, num_steps)`` of
+    ``grid`` in turn; the actor's own solver and step count are restored afterwards, also on error.
+
+    The practical reason to want a contractive sampler: a policy trained and tuned with one sampler
+    should not fail with another or with fewer steps. Returns one row per setting, the metrics
+    beside ``solver`` and ``num_steps``.
+    """
+    from tqdm.auto import tqdm
+
+    from ..diffusion.samplers import get_sampler
+
+    for solver, num_steps in grid:  # every name and count checked before the first evaluation
+        get_sampler(solver)
+        if isinstance(num_steps, bool) or int(num_steps) != num_steps or num_steps < 1:
+            raise ValueError(f"num_steps must be an int >= 1 in the solver-swap grid, got {num_steps!r} for {solver!r}")
+    saved = (actor.solver, actor.num_steps)
+    rows = []
+    try:
+        for solver, num_steps in tqdm(grid, disable=not progress, desc="solver swap"):
+            actor.solver, actor.num_steps = solver, int(num_steps)
+            metrics = evaluate(actor)
+            rows.append({"solver": solver, "num_steps": int(num_steps),
+                         **{k: float(v) for k, v in metrics.items()}})
+    finally:
+        actor.solver, actor.num_steps = saved
+    return rows
