@@ -50,8 +50,10 @@ _ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive
 __all__ = [
     "CheckpointError",
     "CheckpointManager",
+    "RunningSums",
     "get_rng_state",
     "load_checkpoint",
+    "load_policy_config",
     "load_state_into",
     "save_checkpoint",
     "set_rng_state",
@@ -63,7 +65,7 @@ class CheckpointError(ValueError):
     """A checkpoint cannot be written, found or read; the message names the file and why."""
 
 
-def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], *, policy: Any = None) -> Path:
     """Atomically write ``state`` to ``path`` in the torchrl_cdp checkpoint format.
 
     The file is written next to ``path`` under a hidden temporary name, fsynced,
@@ -76,6 +78,13 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
             Convert numpy arrays with ``torch.as_tensor``, dataclass / Hydra configs
             with ``dataclasses.asdict`` / ``OmegaConf.to_container``, RNGs with
             :func:`get_rng_state`.
+
+    Keyword Args:
+        policy: the policy to deploy from this checkpoint (a ``ContractiveDiffusionActor`` or a
+            BC-GMM actor, an ``EMA`` of one, a ``DeployedPolicy``): its description
+            (:mod:`torchrl_cdp.modules.policy_config`, with its normalisation statistics) and weights
+            are stored beside ``state``, so that ``torchrl_cdp.export.load_policy(path)`` rebuilds it
+            and :func:`load_policy_config` reads its description.
 
     Raises:
         CheckpointError: ``state`` holds an object that weights-only loading refuses
@@ -97,6 +106,10 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
         "torch_version": str(torch.__version__),  # TorchVersion is not weights-only safe
         "state": state,
     }
+    if policy is not None:
+        from .export import policy_entry  # export builds on this module
+
+        payload["policy"] = policy_entry(policy)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         with open(tmp, "xb") as file:
@@ -141,6 +154,29 @@ def load_checkpoint(
         Traceback (most recent call last):
         CheckpointError: ... is a torch file but not a torchrl_cdp checkpoint ...
     """
+    return _load_payload(path, map_location, mmap=mmap)["state"]
+
+
+def load_policy_config(path: str | os.PathLike):
+    """The policy description saved with ``save_checkpoint(..., policy=...)``
+    (a :class:`~torchrl_cdp.modules.policy_config.DiffusionPolicyConfig` or
+    :class:`~torchrl_cdp.modules.policy_config.GMMPolicyConfig`, validated), or ``None`` when the
+    checkpoint carries no policy; rebuild the actor with
+    :func:`~torchrl_cdp.modules.policy_config.build_actor`."""
+    from .export import PolicyFileError, load_policy_config as _read
+
+    payload = _load_payload(path, "cpu", mmap=True)
+    if payload.get("policy") is None:
+        return None
+    try:
+        return _read(path)
+    except PolicyFileError as err:
+        raise CheckpointError(str(err)) from None
+
+
+def _load_payload(path: str | os.PathLike, map_location: str | torch.device | None = "cpu", *,
+                  mmap: bool = False) -> dict[str, Any]:
+    """The whole checkpoint (format fields, ``state`` and the optional ``policy``), checked."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist (or is not a file)")
@@ -184,7 +220,7 @@ def load_checkpoint(
             f"{path} has checkpoint format version {version!r}; this torchrl_cdp "
             f"(version {_package_version()}) reads versions up to {FORMAT_VERSION}: upgrade torchrl_cdp"
         )
-    return payload["state"]
+    return payload
 
 
 class CheckpointManager:
@@ -192,11 +228,18 @@ class CheckpointManager:
 
     One run writes to a directory at a time. Temporary files left by a killed
     save are hidden (``.{prefix}_...tmp``), never match a checkpoint name, and are
-    removed by the next :meth:`save`.
+    removed by the next :meth:`save`. A file under a checkpoint name that does not load
+    (planted, or cut short by a copy) is never resumed from and does not take one of the
+    ``keep_last`` places; it is left where it is, for its owner to look at, and
+    :meth:`resolve_resume` refuses to restart from step 0 when every checkpoint is such a file.
+
+    :meth:`register_state` adds the state of any object with ``state_dict`` /
+    ``load_state_dict`` (a :class:`RunningSums` of the metrics not logged yet, ...) to every
+    checkpoint; :meth:`restore_registered` puts it back on resume.
 
     Args:
         directory: created if missing.
-        keep_last: number of checkpoints kept after each save; ``None`` keeps all.
+        keep_last: number of loadable checkpoints kept after each save; ``None`` keeps all.
         prefix: file-name prefix.
 
     Examples:
@@ -210,6 +253,8 @@ class CheckpointManager:
         'ckpt_00000030.pt'
     """
 
+    EXTRA_STATE_KEY = "extra_state"
+
     def __init__(self, directory: str | os.PathLike, keep_last: int | None = 3, prefix: str = "ckpt"):
         if keep_last is not None and keep_last < 1:
             raise ValueError(f"keep_last must be None or >= 1, got {keep_last}")
@@ -217,6 +262,8 @@ class CheckpointManager:
         self.keep_last = keep_last
         self.prefix = prefix
         self._name = re.compile(rf"{re.escape(prefix)}_(\d+)\.pt")
+        self._loadable: dict[Path, tuple[int, int]] = {}  # files written or checked: (size, mtime) when they loaded
+        self._registered: dict[str, Any] = {}
 
     def path_for(self, step: int) -> Path:
         """The file name of the checkpoint at ``step`` (an int >= 0)."""
@@ -224,17 +271,102 @@ class CheckpointManager:
             raise ValueError(f"checkpoint step must be an int >= 0, got {step!r}")
         return self.directory / f"{self.prefix}_{int(step):08d}.pt"
 
-    def save(self, step: int, state: dict[str, Any]) -> Path:
-        """Atomically write the checkpoint of ``step``, then delete the oldest beyond ``keep_last``."""
+    # --- extra state ------------------------------------------------------------------------------
+
+    def register_state(self, name: str, obj: Any) -> None:
+        """Store ``obj.state_dict()`` in every checkpoint this manager saves (under
+        ``state["extra_state"][name]``); :meth:`restore_registered` calls ``obj.load_state_dict``
+        with it. For state the run keeps outside its modules: log accumulators
+        (:class:`RunningSums`), counters, a curriculum.
+
+        Examples:
+            >>> import tempfile, torch
+            >>> sums = RunningSums()
+            >>> manager = CheckpointManager(tempfile.mkdtemp())
+            >>> manager.register_state("log_sums", sums)
+            >>> sums.add({"loss": torch.tensor(2.0)})
+            >>> _ = manager.save(1, {"step": 1})
+            >>> restored = RunningSums()
+            >>> resumed = CheckpointManager(manager.directory)
+            >>> resumed.register_state("log_sums", restored)
+            >>> resumed.restore_registered(resumed.load_latest())
+            ['log_sums']
+            >>> restored.count, restored.means()
+            (1, {'loss': 2.0})
+        """
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"register_state needs a non-empty string name, got {name!r}")
+        if name in self._registered:
+            raise ValueError(f"register_state: {name!r} is already registered")
+        if not (callable(getattr(obj, "state_dict", None)) and callable(getattr(obj, "load_state_dict", None))):
+            raise TypeError(f"register_state({name!r}, ...) needs an object with state_dict() and load_state_dict(), "
+                            f"got {type(obj).__name__}")
+        self._registered[name] = obj
+
+    def restore_registered(self, state: dict[str, Any], *, strict: bool = True) -> list[str]:
+        """Load the registered objects' states from ``state`` (a loaded checkpoint); the names restored.
+
+        A registered name the checkpoint lacks (written before it was registered) raises
+        :class:`CheckpointError` with ``strict``, else it is skipped."""
+        saved = state.get(self.EXTRA_STATE_KEY) or {}
+        missing = [name for name in self._registered if name not in saved]
+        if missing and strict:
+            raise CheckpointError(f"the checkpoint has no extra state {missing} (it holds {sorted(saved)}): it was "
+                                  "saved without register_state(...) for them")
+        restored = []
+        for name, obj in self._registered.items():
+            if name in saved:
+                try:
+                    obj.load_state_dict(saved[name])
+                except (RuntimeError, KeyError, ValueError, TypeError) as err:
+                    raise CheckpointError(f"cannot restore the extra state {name!r} ({type(obj).__name__}): "
+                                          f"{err}") from err
+                restored.append(name)
+        return restored
+
+    # --- files --------------------------------------------------------------------------------------
+
+    def save(self, step: int, state: dict[str, Any], *, policy: Any = None) -> Path:
+        """Atomically write the checkpoint of ``step`` (with the registered extra state and, given
+        ``policy``, the deployable policy: see :func:`save_checkpoint`), then delete the oldest
+        loadable ones beyond ``keep_last``."""
         path = self.path_for(step)  # checks step before anything is touched
+        if self._registered:
+            if not isinstance(state, dict) or self.EXTRA_STATE_KEY in state:
+                raise CheckpointError(f"cannot save {path}: state must be a dict without an {self.EXTRA_STATE_KEY!r} "
+                                      "entry when objects are registered (the manager writes it)")
+            state = {**state, self.EXTRA_STATE_KEY: {name: _state(obj) for name, obj in self._registered.items()}}
         self.directory.mkdir(parents=True, exist_ok=True)
         for stale in self.directory.glob(f".{self.prefix}_*.tmp"):
             stale.unlink(missing_ok=True)
-        path = save_checkpoint(path, state)
+        path = save_checkpoint(path, state, policy=policy)
+        self._mark_loadable(path)
         if self.keep_last is not None:
-            for old in self.checkpoints()[: -self.keep_last]:
+            loadable = [p for p in self.checkpoints() if self._problem(p) is None]
+            for old in loadable[: -self.keep_last]:
                 old.unlink(missing_ok=True)
+                self._loadable.pop(old, None)
         return path
+
+    def _mark_loadable(self, path: Path) -> None:
+        stat = path.stat()
+        self._loadable[path] = (stat.st_size, stat.st_mtime_ns)
+
+    def _problem(self, path: Path) -> str | None:
+        """Why ``path`` does not load, or ``None`` when it does (cached for files that loaded)."""
+        try:
+            stat = path.stat()
+        except OSError as err:
+            return f"{path}: {err}"
+        if self._loadable.get(path) == (stat.st_size, stat.st_mtime_ns):
+            return None
+        try:
+            load_checkpoint(path, mmap=True)
+        except CheckpointError as err:
+            self._loadable.pop(path, None)
+            return str(err)
+        self._loadable[path] = (stat.st_size, stat.st_mtime_ns)
+        return None
 
     def checkpoints(self) -> list[Path]:
         """Checkpoint files in the directory, oldest step first (not checked for validity)."""
@@ -245,13 +377,16 @@ class CheckpointManager:
         ]
         return [path for _, path in sorted(found)]
 
+    def unreadable(self) -> list[tuple[Path, str]]:
+        """``(path, why)`` of each file under a checkpoint name that does not load."""
+        return [(path, why) for path in self.checkpoints() if (why := self._problem(path)) is not None]
+
     def latest(self) -> Path | None:
         """The newest checkpoint that loads, or ``None``; unreadable ones are skipped with a warning."""
         for path in reversed(self.checkpoints()):
-            try:
-                load_checkpoint(path, mmap=True)
-            except CheckpointError as err:
-                warnings.warn(f"skipping unreadable checkpoint: {err}", stacklevel=2)
+            problem = self._problem(path)
+            if problem is not None:
+                warnings.warn(f"skipping unreadable checkpoint: {problem}", stacklevel=2)
                 continue
             return path
         return None
@@ -261,33 +396,100 @@ class CheckpointManager:
         path = self.latest()
         return None if path is None else load_checkpoint(path, map_location)
 
+    def _nothing_loadable(self, resume, directory: Path) -> CheckpointError:
+        bad = CheckpointManager(directory, prefix=self.prefix).unreadable() if directory != self.directory \
+            else self.unreadable()
+        if not bad:
+            return CheckpointError(f"resume={str(resume)!r}: no loadable {self.prefix}_*.pt checkpoint in that "
+                                   "directory")
+        listing = "; ".join(f"{path.name}: {why}" for path, why in bad)
+        return CheckpointError(
+            f"resume={str(resume)!r}: no loadable {self.prefix}_*.pt checkpoint in {directory}, and {len(bad)} "
+            f"unreadable one(s), so the run would restart from step 0: {listing}. Move or delete them to start "
+            "afresh in this folder, or start a new run folder")
+
     def resolve_resume(self, resume: bool | str | os.PathLike | None) -> Path | None:
         """Turn a ``resume`` config value into the checkpoint file to continue from.
 
         * ``False`` / ``None`` / ``""``: start fresh, returns ``None``.
         * ``True``: the newest loadable checkpoint of this manager's directory, or
-          ``None`` when there is none yet, so ``resume=true`` can stay set on a job
-          that a scheduler may preempt and restart.
+          ``None`` when there is no checkpoint file yet, so ``resume=true`` can stay set on a
+          job that a scheduler may preempt and restart. When checkpoint files exist but none
+          loads, :class:`CheckpointError` names them: the run does not silently restart from 0.
         * a path: that file, or the newest loadable checkpoint of that directory;
           an explicit path with nothing to resume from raises :class:`CheckpointError`.
         """
         if resume is None or resume is False or resume == "":
             return None
         if resume is True:
-            return self.latest()
+            latest = self.latest()
+            if latest is None and self.checkpoints():
+                raise self._nothing_loadable(resume, self.directory)
+            return latest
         if not isinstance(resume, (str, os.PathLike)):
             raise TypeError(f"resume must be a bool or a path, got {type(resume).__name__}: {resume!r}")
         path = Path(resume)
         if path.is_dir():
             latest = CheckpointManager(path, prefix=self.prefix).latest()
             if latest is None:
-                raise CheckpointError(
-                    f"resume={str(resume)!r}: no loadable {self.prefix}_*.pt checkpoint in that directory"
-                )
+                raise self._nothing_loadable(resume, path)
             return latest
         if not path.is_file():
             raise CheckpointError(f"resume={str(resume)!r}: no such checkpoint file or directory")
         return path
+
+
+class RunningSums:
+    """Sums of the metrics of the steps since the last logged row, and how many steps and seconds they
+    cover; a checkpoint keeps them (``state_dict`` / ``load_state_dict``, e.g. through
+    :meth:`CheckpointManager.register_state`), so that the first row a resumed run logs averages the
+    same steps as an uninterrupted run's, whatever ``checkpoint_interval`` and ``log_interval`` are.
+
+    Values are summed in their own dtype (tensors stay tensors), as a running ``TensorDict`` sum would.
+
+    Examples:
+        >>> import torch
+        >>> sums = RunningSums()
+        >>> sums.add({"loss": torch.tensor(1.0)}, seconds=0.5)
+        >>> sums.add({"loss": torch.tensor(3.0)}, seconds=0.5)
+        >>> sums.count, sums.seconds, sums.means()
+        (2, 1.0, {'loss': 2.0})
+        >>> sums.reset(); sums.count
+        0
+    """
+
+    def __init__(self):
+        self.sums: dict[str, Any] = {}
+        self.count = 0
+        self.seconds = 0.0
+
+    def add(self, values, *, seconds: float = 0.0, count: int = 1) -> None:
+        """Add one step's metrics (a dict or a TensorDict of scalars) and its duration."""
+        items = values.items(True, True) if hasattr(values, "batch_size") else values.items()
+        for key, value in items:
+            key = key if isinstance(key, str) else ".".join(key)
+            value = value.detach() if isinstance(value, torch.Tensor) else value
+            self.sums[key] = value if key not in self.sums else self.sums[key] + value
+        self.count += int(count)
+        self.seconds += float(seconds)
+
+    def means(self) -> dict[str, float]:
+        """``sum / count`` of each metric (empty before the first :meth:`add`)."""
+        return {key: float(value) / self.count for key, value in self.sums.items()} if self.count else {}
+
+    def reset(self) -> None:
+        self.sums, self.count, self.seconds = {}, 0, 0.0
+
+    def state_dict(self) -> dict[str, Any]:
+        sums = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in self.sums.items()}
+        return {"sums": sums, "count": self.count, "seconds": self.seconds}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        missing = {"sums", "count", "seconds"} - set(state)
+        if missing:
+            raise KeyError(f"RunningSums state lacks {sorted(missing)}; expected sums, count, seconds")
+        self.sums = dict(state["sums"])
+        self.count, self.seconds = int(state["count"]), float(state["seconds"])
 
 
 def state_of(**objects: Any) -> dict[str, Any]:

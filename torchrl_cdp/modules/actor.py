@@ -124,6 +124,8 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         self.action_shape = _as_shape(action_dim, "action_dim")
         self.action_numel = math.prod(self.action_shape)
         self.obs_shape = None if obs_dim is None else ((0,) if obs_dim == 0 else _as_shape(obs_dim, "obs_dim"))
+        # the backbone by name, which ``config`` describes (None: a module given here, which no config rebuilds)
+        self._denoiser_spec = (denoiser_type, dict(denoiser_kwargs or {})) if denoiser is None else None
         if denoiser is None:
             if self.obs_shape is None and observation_encoder is None:
                 raise ValueError("obs_dim is required when no denoiser is given (0 for an unconditional actor)")
@@ -156,6 +158,23 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
                 (self.action_low <= self.action_high).all()):
             raise ValueError(f"action_low must be <= action_high everywhere, got action_low={self.action_low.tolist()} "
                              f"and action_high={self.action_high.tolist()}")
+
+    @classmethod
+    def from_config(cls, config) -> ContractiveDiffusionActor:
+        """The actor a :class:`~torchrl_cdp.modules.policy_config.DiffusionPolicyConfig` (or its dict) describes."""
+        from .policy_config import DiffusionPolicyConfig, build_actor
+
+        if not isinstance(config, DiffusionPolicyConfig):
+            config = DiffusionPolicyConfig.from_dict(config)
+        return build_actor(config)
+
+    @property
+    def config(self):
+        """This actor's :class:`~torchrl_cdp.modules.policy_config.DiffusionPolicyConfig`, with the sampler
+        settings as they are now; ``PolicyConfigError`` for a custom backbone or an encoder without a config."""
+        from .policy_config import policy_config_of
+
+        return policy_config_of(self)
 
     # --- helpers -----------------------------------------------------------------------------
 

@@ -158,6 +158,7 @@ class GaussianMixtureHead(TensorDictModuleBase):
         self.obs_shape = None if obs_shape is None else tuple(obs_shape)
         self.observation_encoder = observation_encoder
         self.num_modes, self.min_std = int(num_modes), float(min_std)
+        self.hidden_dim, self.num_layers = int(hidden_dim), int(num_layers)  # for the actor's config
         if observation_encoder is not None:
             in_features = getattr(observation_encoder, "out_features", None)
             if not isinstance(in_features, int) or in_features < 1:
@@ -240,6 +241,22 @@ class GaussianMixtureActor(ProbabilisticActor):
                          distribution_class=GaussianMixture, distribution_kwargs={"sample_scale": None},
                          default_interaction_type=ExplorationType.DETERMINISTIC)
         self.low_noise_eval = bool(low_noise_eval)
+
+    @classmethod
+    def from_config(cls, config) -> GaussianMixtureActor:
+        """The actor a :class:`~torchrl_cdp.modules.policy_config.GMMPolicyConfig` (or its dict) describes."""
+        from .policy_config import GMMPolicyConfig, build_actor
+
+        if not isinstance(config, GMMPolicyConfig):
+            config = GMMPolicyConfig.from_dict(config)
+        return build_actor(config)
+
+    @property
+    def config(self):
+        """This actor's :class:`~torchrl_cdp.modules.policy_config.GMMPolicyConfig`."""
+        from .policy_config import policy_config_of
+
+        return policy_config_of(self)
 
     @property
     def head(self) -> GaussianMixtureHead:
