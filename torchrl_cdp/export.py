@@ -429,7 +429,7 @@ class DeployedPolicy(TensorDictModuleBase):
             raise ValueError(f"num_samples must be a positive int or None, got {num_samples!r}")
         deterministic = self._is_deterministic(deterministic)
         count = math.prod(batch)
-        shape = (count * (num_samples or 1), self.actor.action_numel)
+        shape = (count * (num_samples or 1), math.prod(self.action_shape))
         flat = {key: t.reshape(count, *spec[key][0]) for key, t in inputs.items()}
         if self.kind == "gmm":
             if noise is not None or generator is not None:
