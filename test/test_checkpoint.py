@@ -17,6 +17,7 @@ from torchrl_cdp import checkpoint
 from torchrl_cdp.checkpoint import (
     CheckpointError,
     CheckpointManager,
+    RunningSums,
     get_rng_state,
     load_checkpoint,
     load_state_into,
@@ -242,7 +243,99 @@ def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path):
 
     expected, got = load_checkpoint(tmp_path / "full.pt"), load_checkpoint(out)
     assert got["losses"] == expected["losses"] and len(got["losses"]) == 60
+    # rows over 7 steps, checkpoints every 10: the resumed rows average the same steps as the full run's
+    assert got["logged"] == expected["logged"] and [row[2] for row in got["logged"]] == [7] * 8
     for name in ("model", "ema"):
         assert expected[name].keys() == got[name].keys()
         for key, value in expected[name].items():
             assert torch.equal(got[name][key], value), f"{name}.{key} differs after resume"
+
+
+# --- resume with unreadable checkpoints, keep_last, extra state -------------------------------------
+
+def _plant_pickle(path):
+    """A file under a checkpoint name that pickles code (weights-only loading refuses it)."""
+    torch.save({"format": checkpoint.FORMAT, "version": 1, "state": {"x": _RunsCodeWhenUnpickled(path.with_suffix(
+        ".ran"))}}, path)
+
+
+def test_resume_with_only_unreadable_checkpoints_is_an_error_naming_them(tmp_path):
+    manager = CheckpointManager(tmp_path)
+    _plant_pickle(manager.path_for(10))
+    whole = save_checkpoint(tmp_path / "whole.pt", {"w": torch.randn(64)}).read_bytes()
+    manager.path_for(20).write_bytes(whole[: len(whole) // 2])  # cut short by a copy
+    with pytest.warns(UserWarning, match="skipping unreadable checkpoint"):
+        with pytest.raises(CheckpointError, match=r"(?s)no loadable ckpt_\*.pt checkpoint .* 2 unreadable one\(s\), so "
+                                                  r"the run would restart from step 0: ckpt_00000010.pt: .*pickled "
+                                                  r"Python objects.*ckpt_00000020.pt: .*truncated"):
+            manager.resolve_resume(True)
+    with pytest.raises(CheckpointError, match="ckpt_00000010.pt"):  # a run folder given as the resume path
+        CheckpointManager(tmp_path / "elsewhere").resolve_resume(tmp_path)
+    assert not manager.path_for(10).with_suffix(".ran").exists()  # refused, not run
+    assert CheckpointManager(tmp_path / "fresh").resolve_resume(True) is None  # no file at all: a fresh start
+    manager.save(30, {"step": 30})  # one readable checkpoint: resumed from, the others left alone
+    assert manager.resolve_resume(True) == manager.path_for(30)
+    assert [p.name for p, _ in manager.unreadable()] == ["ckpt_00000010.pt", "ckpt_00000020.pt"]
+
+
+def test_unreadable_files_do_not_count_against_keep_last(tmp_path):
+    manager = CheckpointManager(tmp_path, keep_last=2)
+    _plant_pickle(manager.path_for(1000))  # newest by its name, but not a checkpoint
+    for step in (10, 20, 30):
+        manager.save(step, {"step": step})
+    assert [p.name for p in manager.checkpoints()] == ["ckpt_00000020.pt", "ckpt_00000030.pt", "ckpt_00001000.pt"]
+    assert [p.name for p, _ in manager.unreadable()] == ["ckpt_00001000.pt"]  # left for its owner to look at
+    with pytest.warns(UserWarning, match="ckpt_00001000.pt"):
+        assert manager.load_latest()["step"] == 30
+
+
+def test_registered_state_travels_with_every_checkpoint(tmp_path):
+    sums = RunningSums()
+    manager = CheckpointManager(tmp_path)
+    manager.register_state("log_sums", sums)
+    sums.add({"loss": torch.tensor(1.0), "lr": 0.5}, seconds=0.25)
+    manager.save(5, {"step": 5})
+    state = load_checkpoint(manager.path_for(5))
+    assert state["extra_state"]["log_sums"]["count"] == 1
+    resumed, other = RunningSums(), CheckpointManager(tmp_path)
+    other.register_state("log_sums", resumed)
+    assert other.restore_registered(state) == ["log_sums"]
+    assert (resumed.count, resumed.seconds, resumed.means()) == (1, 0.25, {"loss": 1.0, "lr": 0.5})
+    other.register_state("curriculum", RunningSums())
+    with pytest.raises(CheckpointError, match=r"no extra state \['curriculum'\]"):
+        other.restore_registered(state)
+    assert other.restore_registered(state, strict=False) == ["log_sums"]
+    with pytest.raises(ValueError, match="already registered"):
+        other.register_state("log_sums", RunningSums())
+    with pytest.raises(TypeError, match="state_dict"):
+        other.register_state("counter", 3)
+    with pytest.raises(CheckpointError, match="without an 'extra_state' entry"):
+        manager.save(6, {"extra_state": {}})
+
+
+def _logged_rows(run_dir, total, stop=None, log_every=3, checkpoint_every=5):
+    """A training loop's log rows (mean loss over ``log_every`` steps); with ``stop`` it is killed there
+    and resumed from its last checkpoint."""
+    manager, sums = CheckpointManager(run_dir, keep_last=None), RunningSums()
+    manager.register_state("log_sums", sums)
+    step, rows = 0, []
+    state = manager.load_latest()
+    if state is not None:
+        step, rows = state["step"], [tuple(r) for r in state["rows"]]
+        manager.restore_registered(state)
+    while step < (total if stop is None else stop):
+        step += 1
+        sums.add({"loss": torch.tensor(float(step * step))})
+        if step % log_every == 0:
+            rows.append((step, sums.means()["loss"], sums.count))
+            sums.reset()
+        if step % checkpoint_every == 0:
+            manager.save(step, {"step": step, "rows": [list(r) for r in rows]})
+    return rows
+
+
+def test_resumed_logs_equal_an_uninterrupted_run(tmp_path):
+    full = _logged_rows(tmp_path / "full", 20)
+    _logged_rows(tmp_path / "killed", 20, stop=12)  # checkpoint at 10 holds step 10's pending sum (step 10)
+    assert _logged_rows(tmp_path / "killed", 20) == full
+    assert [count for *_, count in full] == [3] * 6

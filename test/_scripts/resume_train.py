@@ -4,7 +4,9 @@ Used by ``test/test_checkpoint.py``: a run killed with SIGKILL and resumed must 
 bitwise equal to an uninterrupted one. It exercises everything an example script
 checkpoints: model, EMA copy, Adam, cosine LR schedule, a TorchRL replay buffer
 that keeps growing (storage, writer cursor), python / numpy / torch RNGs, a step
-counter, a metric history and a config.
+counter, a metric history, the log accumulators (rows averaged over ``log_every`` steps, not a
+multiple of ``checkpoint_every``: a resumed run must log the rows an uninterrupted one does) and a
+config.
 
     python test/_scripts/resume_train.py --dir RUN --out final.pt [--resume]
         [--kill-at-step 35] [--kill-in-save-at-step 50]
@@ -25,6 +27,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffe
 from torchrl_cdp import checkpoint
 from torchrl_cdp.checkpoint import (
     CheckpointManager,
+    RunningSums,
     get_rng_state,
     load_checkpoint,
     load_state_into,
@@ -40,7 +43,7 @@ parser.add_argument("--resume", action="store_true")
 parser.add_argument("--kill-at-step", type=int, default=None)
 parser.add_argument("--kill-in-save-at-step", type=int, default=None)
 args = parser.parse_args()
-config = {"seed": 0, "num_steps": 60, "checkpoint_every": 10, "batch_size": 16, "lr": 1e-2}
+config = {"seed": 0, "num_steps": 60, "checkpoint_every": 10, "log_every": 7, "batch_size": 16, "lr": 1e-2}
 
 torch.set_num_threads(1)
 torch.use_deterministic_algorithms(True)
@@ -64,14 +67,17 @@ replay_buffer = TensorDictReplayBuffer(
 replay_buffer.extend(new_transitions(128))
 
 manager = CheckpointManager(args.dir, keep_last=2)
-step, losses = 0, []
+log_sums = RunningSums()  # the steps since the last logged row travel in the checkpoint
+manager.register_state("log_sums", log_sums)
+step, losses, logged = 0, [], []
 resume_path = manager.resolve_resume(args.resume)
 if resume_path is not None:
     state = load_checkpoint(resume_path)
     load_state_into(state, model=model, ema=ema, optimizer=optimizer, scheduler=scheduler,
                     replay_buffer=replay_buffer)
     assert state["config"] == config, "resuming with a different config"
-    step, losses = state["step"], list(state["losses"])
+    step, losses, logged = state["step"], list(state["losses"]), [list(row) for row in state["logged"]]
+    manager.restore_registered(state)
     set_rng_state(state["rng"])  # last: loading must not shift the draws that follow
 
 if args.kill_in_save_at_step is not None:
@@ -98,13 +104,17 @@ while step < config["num_steps"]:
     scheduler.step()
     ema.update_parameters(model)
     losses.append(loss.item())
+    log_sums.add({"loss": loss.detach()})
+    if step % config["log_every"] == 0:
+        logged.append([step, log_sums.means()["loss"], log_sums.count])
+        log_sums.reset()
     if step % config["checkpoint_every"] == 0:
         manager.save(step, {
             **state_of(model=model, ema=ema, optimizer=optimizer, scheduler=scheduler,
                        replay_buffer=replay_buffer),
-            "step": step, "losses": losses, "config": config, "rng": get_rng_state(),
+            "step": step, "losses": losses, "logged": logged, "config": config, "rng": get_rng_state(),
         })
     if step == args.kill_at_step:
         os.kill(os.getpid(), signal.SIGKILL)
 
-save_checkpoint(args.out, {"model": model.state_dict(), "ema": ema.state_dict(), "losses": losses})
+save_checkpoint(args.out, {"model": model.state_dict(), "ema": ema.state_dict(), "losses": losses, "logged": logged})
