@@ -338,7 +338,8 @@ class _CustomDenoiser(nn.Module):
 
 
 @pytest.mark.parametrize("make, match", [
-    (lambda: ContractiveDiffusionActor(2, 3, denoiser=_CustomDenoiser()), r"_CustomDenoiser module.*built-in backbones"),
+    (lambda: ContractiveDiffusionActor(2, 3, denoiser=_CustomDenoiser()),
+     r"_CustomDenoiser module.*built-in backbones"),
     (lambda: ContractiveDiffusionActor(2, 0), "unconditional"),
     (lambda: ContractiveDiffusionActor(2, observation_encoder=MLPEncoderConfig([3], 4).build()),
      "observation_encoder .*has no config: build it with .*build_encoder"),

@@ -57,7 +57,6 @@ import dataclasses
 import json
 import math
 import os
-import shutil
 import uuid
 from pathlib import Path
 from typing import Any, Mapping
@@ -669,7 +668,8 @@ def _compare_tensors(expected: dict, found: Mapping[str, tuple[list[int], Any]],
               if found[k][1] is not None and found[k][1] != expected[k][1]]
     problems = []
     if missing:
-        problems.append(f"missing tensors {missing[:5]}" + (f" and {len(missing) - 5} more" if len(missing) > 5 else ""))
+        more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
+        problems.append(f"missing tensors {missing[:5]}{more}")
     if unexpected:
         problems.append(f"unexpected tensors {unexpected[:5]}"
                         + (f" and {len(unexpected) - 5} more" if len(unexpected) > 5 else ""))

@@ -27,7 +27,7 @@ Example:
     >>> DiffusionPolicyConfig.from_dict({**config.to_dict(), "num_steps": 10**6})  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    torchrl_cdp.modules.policy_config.PolicyConfigError: diffusion policy config: num_steps must be an int in [1, 1000], got 1000000
+    torchrl_cdp.modules.policy_config.PolicyConfigError: diffusion policy config: num_steps must be an int in ...
 """
 from __future__ import annotations
 
@@ -35,14 +35,14 @@ import dataclasses
 import inspect
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping, Sequence
+from typing import Any, ClassVar, Mapping
 
 import torch
 from torch import nn
 
-__all__ = ["DiffusionPolicyConfig", "GMMPolicyConfig", "MLPEncoderConfig", "Normalization", "ObservationEncoderConfig",
-           "PolicyConfigError", "PolicyLimits", "DEFAULT_LIMITS", "build_actor", "build_encoder", "policy_config_from_dict",
-           "policy_config_of"]
+__all__ = ["DEFAULT_LIMITS", "ActionStats", "DiffusionPolicyConfig", "GMMPolicyConfig", "MLPEncoderConfig",
+           "Normalization", "ObservationEncoderConfig", "ObservationStats", "PolicyConfigError", "PolicyLimits",
+           "build_actor", "build_encoder", "policy_config_from_dict", "policy_config_of", "with_normalization"]
 
 
 class PolicyConfigError(ValueError):
@@ -356,9 +356,10 @@ class ObservationEncoderConfig:
     def build(self) -> nn.Module:
         from ..nn.encoders import ObservationEncoder
 
-        return ObservationEncoder(self.lowdim_dim, self.image_keys, obs_steps=self.obs_steps, lowdim_key=self.lowdim_key,
-                                  image_size=self.image_size, crop_size=self.crop_size, width=self.width,
-                                  num_keypoints=self.num_keypoints, image_features=self.image_features)
+        return ObservationEncoder(self.lowdim_dim, self.image_keys, obs_steps=self.obs_steps,
+                                  lowdim_key=self.lowdim_key, image_size=self.image_size, crop_size=self.crop_size,
+                                  width=self.width, num_keypoints=self.num_keypoints,
+                                  image_features=self.image_features)
 
     def observation_spec(self) -> dict[str, tuple[tuple[int, ...], str]]:
         spec = {self.lowdim_key: ((self.obs_steps, self.lowdim_dim), "float32")} if self.lowdim_dim else {}
