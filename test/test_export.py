@@ -577,3 +577,18 @@ def test_docstring_examples():
     for module in (torchrl_cdp.export, torchrl_cdp.modules.policy_config):
         result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
         assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_docs_examples_run(capsys):
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "export.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) >= 4
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, "docs/export.md", "exec"), namespace)  # noqa: S102 - our own docs
+    printed = capsys.readouterr().out
+    assert "['config.json', 'model.safetensors', 'normalization.safetensors']" in printed
+    assert "num_steps must be an int in [1, 2], got 3" in printed
