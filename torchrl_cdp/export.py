@@ -248,6 +248,10 @@ class DeployedPolicy(TensorDictModuleBase):
             full = math.prod(stats.shape) == math.prod(shape) and not _trailing(stats.shape, shape)
             self._obs_norm[key] = (mean.reshape(shape if full else stats.shape), std.reshape(shape if full else
                                                                                            stats.shape), stats.eps)
+        action = self.normalization.action
+        self._action_norm = None if action is None else (torch.tensor(action.low).reshape(action.shape),
+                                                         torch.tensor(action.high).reshape(action.shape),
+                                                         action.min_range)
         self.deterministic = deterministic
         self.metadata = dict(metadata or {})
         self.format_version = POLICY_FORMAT_VERSION
@@ -336,14 +340,13 @@ class DeployedPolicy(TensorDictModuleBase):
     def denormalize_action(self, action: torch.Tensor) -> torch.Tensor:
         """``low + (a + 1) / 2 * (high - low)`` (min-max scaling undone; a constant dimension of an
         ActionNormalizer is shifted, ``a + low``), or ``a`` without a scale."""
-        stats = self.normalization.action
-        if stats is None:
+        if self._action_norm is None:
             return action
-        low = torch.tensor(stats.low).reshape(stats.shape).to(action)
-        high = torch.tensor(stats.high).reshape(stats.shape).to(action)
-        if stats.min_range is None:
+        low, high, min_range = self._action_norm
+        low, high = low.to(action), high.to(action)
+        if min_range is None:
             return low + (action + 1.0) * 0.5 * (high - low)
-        constant = (high - low) < stats.min_range
+        constant = (high - low) < min_range
         span = torch.where(constant, torch.full_like(low, 2.0), high - low)
         shift = torch.where(constant, torch.zeros_like(low), torch.ones_like(low))
         return (action + shift) * span / 2.0 + low
