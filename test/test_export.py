@@ -460,7 +460,7 @@ def test_huge_hidden_dim_refused_before_allocating(exported, tmp_path, no_real_b
      r"the statistic 'observation.mean' has shape \[5\], its config declares \[4\]"),
     (lambda d: d["policy"].update(action_low=[0.5] * 3), r"action_low tensor differs from its config"),
     (lambda d: d.update(format_version=POLICY_FORMAT_VERSION + 1), "format version 3 .* upgrade torchrl_cdp"),
-    (lambda d: d.update(format_version=1), "format version 1 .*export the policy again"),
+    (lambda d: d.update(format_version=1), r"version-1 policy document has unknown key\(s\) \['policy', 'type'\]"),
     (lambda d: d.update(format_version="2"), "not a positive int"),
     (lambda d: d.update(format="other"), "lacks format"),
     (lambda d: d.update(deterministic="yes"), "deterministic must be true, false or null"),
@@ -469,6 +469,42 @@ def test_hostile_or_damaged_descriptions_refused(exported, tmp_path, edit, match
     with pytest.raises(PolicyFileError, match=match) as info:
         load_policy(_rewrite_document(exported, tmp_path / "edited.safetensors", edit))
     assert isinstance(info.value, CheckpointError) and "edited.safetensors" in str(info.value)
+
+
+def _write_version_1(path, actor, stats, low, high):
+    """A policy file as torchrl_cdp wrote it before policy descriptions (format version 1, MLPs only)."""
+    spec = actor.config
+    document = {
+        "format": "torchrl_cdp.policy", "format_version": 1, "torchrl_cdp_version": "0.1.0", "torch_version": "2",
+        "actor": {"action_shape": spec.action_shape, "obs_shape": spec.obs_shape, "in_keys": ["observation"],
+                  "out_keys": ["action"], "denoiser_type": spec.denoiser,
+                  "denoiser_kwargs": {k: spec.denoiser_kwargs[k] for k in ("hidden_dim", "num_layers", "time_dim")},
+                  "schedule": spec.schedule, "prediction": spec.prediction, "solver": spec.solver,
+                  "num_steps": spec.num_steps, "time_spacing": spec.time_spacing,
+                  "clip_denoised": spec.clip_denoised, "num_extra_steps": spec.num_extra_steps,
+                  "temperature": spec.temperature, "has_action_low": True, "has_action_high": True,
+                  "dtype": "float32"},
+        "observation_norm": {"eps": stats.eps}, "action_scale": True, "deterministic": None, "metadata": {"v": 1},
+    }
+    tensors = {f"actor.{k}": v.contiguous() for k, v in actor.state_dict().items()}
+    tensors.update({"observation_norm.mean": stats.mean.reshape(spec.obs_shape).contiguous(),
+                    "observation_norm.std": stats.std.reshape(spec.obs_shape).contiguous(),
+                    "action_scale.low": low.expand(spec.action_shape).contiguous(),
+                    "action_scale.high": high.expand(spec.action_shape).contiguous()})
+    save_file(tensors, str(path), metadata={"torchrl_cdp.policy": json.dumps(document)})
+    return path
+
+
+def test_version_1_files_still_load(tmp_path):
+    actor = _actor("residual_mlp")
+    stats = ObservationNormStats(mean=torch.randn(2, 5), std=torch.rand(2, 5) + 0.5)
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
+    policy = load_policy(_write_version_1(tmp_path / "v1.safetensors", actor, stats, low, high))
+    assert policy.format_version == 1 and policy.metadata == {"v": 1}
+    assert policy.config == dataclasses.replace(actor.config, normalization=policy.normalization, action_steps=None)
+    expected = DeployedPolicy(actor, obs_stats=stats, action_scale=(low.expand(4, 2), high.expand(4, 2)))
+    obs, noise = torch.randn(3, 2, 5), torch.randn(3, 8)
+    assert torch.equal(policy(obs, noise=noise), expected(obs, noise=noise))
 
 
 def test_hostile_tensors_refused(exported, tmp_path):

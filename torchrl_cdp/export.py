@@ -846,7 +846,7 @@ def _read_header(path: Path, data: bytes, what: str = "a torchrl_cdp policy") ->
             "tensors": {k: (shapes[k], _SAFETENSORS_DTYPES.get(dtypes[k], dtypes[k])) for k in shapes}}
 
 
-def _check_document(document, path) -> dict:
+def _check_document(document, path, *, version_1: bool = False) -> dict:
     if not isinstance(document, dict) or document.get("format") != POLICY_FORMAT:
         raise PolicyFileError(f"{path} is corrupt: its policy document lacks format={POLICY_FORMAT!r}")
     version = document.get("format_version")
@@ -857,11 +857,11 @@ def _check_document(document, path) -> dict:
             f"{path} has policy format version {version} (written by torchrl_cdp "
             f"{document.get('torchrl_cdp_version', '?')}); this torchrl_cdp (version {_package_version()}) "
             f"reads versions up to {POLICY_FORMAT_VERSION}: upgrade torchrl_cdp")
+    if version == 1 and version_1:  # upgraded by the one-file reader, which has its tensors
+        return document
     if version < POLICY_FORMAT_VERSION:
-        raise PolicyFileError(
-            f"{path} has policy format version {version} (torchrl_cdp {document.get('torchrl_cdp_version', '?')}), "
-            f"which described only MLP policies by their layer shapes; this torchrl_cdp reads version "
-            f"{POLICY_FORMAT_VERSION}: export the policy again from its training checkpoint")
+        raise PolicyFileError(f"{path} is corrupt: policy format version {version} had no policy folders or "
+                              "checkpoint policies")
     allowed = {"type", "format", "format_version", "torchrl_cdp_version", "torch_version", "policy", "deterministic",
                "metadata"}
     unknown = sorted(set(map(str, document)) - allowed)
@@ -960,11 +960,7 @@ def _read_policy(path: Path, limits: PolicyLimits):
         found = sorted(meta) if isinstance(meta, dict) else None
         raise PolicyFileError(f"{path} is a safetensors file but not a torchrl_cdp policy: its metadata has no "
                               f"{_META_KEY!r} entry (found {found}); write one with export_policy")
-    document = _check_document(_parse_json(meta[_META_KEY], path, f"{_META_KEY!r} metadata"), path)
-    weights = {k.removeprefix("actor."): v for k, v in header["tensors"].items() if k.startswith("actor.")}
-    others = sorted(k for k in header["tensors"] if not k.startswith(("actor.", "normalization.")))
-    if others:
-        raise PolicyFileError(f"{path} is corrupt: unexpected tensors {others[:5]}")
+    document = _check_document(_parse_json(meta[_META_KEY], path, f"{_META_KEY!r} metadata"), path, version_1=True)
     loaded = {}
 
     def load_all():
@@ -972,12 +968,73 @@ def _read_policy(path: Path, limits: PolicyLimits):
             loaded.update(tensors_of(data, path))
         return loaded
 
+    if document["format_version"] == 1:
+        document, renamed = _upgrade_version_1(document, load_all(), path)
+        loaded.clear()
+        loaded.update(renamed)
+        header["tensors"] = {k: (list(v.shape), v.dtype) for k, v in renamed.items()}
+    weights = {k.removeprefix("actor."): v for k, v in header["tensors"].items() if k.startswith("actor.")}
+    others = sorted(k for k in header["tensors"] if not k.startswith(("actor.", "normalization.")))
+    if others:
+        raise PolicyFileError(f"{path} is corrupt: unexpected tensors {others[:5]}")
+
     stats = {}
     if any(k.startswith("normalization.") for k in header["tensors"]):
         stats = {k.removeprefix("normalization."): v for k, v in load_all().items() if k.startswith("normalization.")}
     config = _config_of(document["policy"], stats, path, limits)
     return document, config, weights, lambda: {k.removeprefix("actor."): v for k, v in load_all().items()
                                                if k.startswith("actor.")}
+
+
+_VERSION_1_ACTOR = {"action_shape", "obs_shape", "in_keys", "out_keys", "denoiser_type", "denoiser_kwargs", "schedule",
+                    "prediction", "solver", "num_steps", "time_spacing", "clip_denoised", "num_extra_steps",
+                    "temperature", "has_action_low", "has_action_high", "dtype"}
+
+
+def _upgrade_version_1(document: dict, tensors: dict, path) -> tuple[dict, dict]:
+    """A version-1 file (MLP policies, written by torchrl_cdp before policy descriptions) as version 2:
+    the same settings as a description, and the tensors under the version-2 names."""
+    allowed = {"format", "format_version", "torchrl_cdp_version", "torch_version", "actor", "observation_norm",
+               "action_scale", "deterministic", "metadata"}
+    actor = document.get("actor")
+    unknown = sorted(set(map(str, document)) - allowed) + sorted(
+        set(map(str, actor)) - _VERSION_1_ACTOR if isinstance(actor, dict) else [])
+    if not isinstance(actor, dict) or unknown:
+        raise PolicyFileError(f"{path} is corrupt: its version-1 policy document has unknown key(s) {unknown} or no "
+                              "'actor' entry")
+    missing = sorted(_VERSION_1_ACTOR - set(actor))
+    if missing:
+        raise PolicyFileError(f"{path} is corrupt: its version-1 actor config lacks {missing}")
+    renamed = {k: v for k, v in tensors.items() if k.startswith("actor.")}
+    policy = {"kind": "diffusion", "denoiser": actor["denoiser_type"],
+              **{k: actor[k] for k in _VERSION_1_ACTOR if k not in ("denoiser_type", "has_action_low",
+                                                                   "has_action_high")}}
+    for name in ("action_low", "action_high"):
+        bound = tensors.get(f"actor.{name}")
+        policy[name] = None if not actor[f"has_{name}"] or bound is None else bound.reshape(-1).tolist()
+    normalization = {"observation": {}, "action": None}
+    key = actor["in_keys"][0] if isinstance(actor["in_keys"], list) and actor["in_keys"] else "observation"
+    norm = document.get("observation_norm")
+    if norm is not None:
+        mean, std = tensors.get("observation_norm.mean"), tensors.get("observation_norm.std")
+        if mean is None or std is None or not isinstance(norm, dict):
+            raise PolicyFileError(f"{path} is corrupt: its observation statistics are missing")
+        renamed[f"normalization.{key}.mean"], renamed[f"normalization.{key}.std"] = mean, std
+        normalization["observation"][key] = {"shape": list(mean.shape), "eps": norm.get("eps")}
+    if document.get("action_scale"):
+        low, high = tensors.get("action_scale.low"), tensors.get("action_scale.high")
+        if low is None or high is None:
+            raise PolicyFileError(f"{path} is corrupt: its action scale is missing")
+        renamed["normalization.action.min"], renamed["normalization.action.max"] = low, high
+        normalization["action"] = {"shape": list(low.shape), "min_range": None}
+    extra = sorted(set(tensors) - {k for k in tensors if k.startswith("actor.")} - {
+        "observation_norm.mean", "observation_norm.std", "action_scale.low", "action_scale.high"})
+    if extra:
+        raise PolicyFileError(f"{path} is corrupt: unexpected tensors {extra[:5]}")
+    policy["normalization"] = normalization if normalization["observation"] or normalization["action"] else None
+    upgraded = {k: document[k] for k in ("format", "torchrl_cdp_version", "torch_version", "deterministic",
+                                          "metadata") if k in document}
+    return {**upgraded, "format_version": 1, "policy": policy}, renamed
 
 
 def load_policy_config(path: str | os.PathLike, *, limits: PolicyLimits = DEFAULT_LIMITS):
