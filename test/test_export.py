@@ -23,7 +23,7 @@ from torchrl_cdp.export import (CONFIG_NAME, MODEL_NAME, NORMALIZATION_NAME, POL
 from torchrl_cdp.modules.gmm import GaussianMixtureActor, make_gmm_actor
 from torchrl_cdp.modules.policy_config import (DiffusionPolicyConfig, GMMPolicyConfig, MLPEncoderConfig, Normalization,
                                                ObservationEncoderConfig, PolicyConfigError, PolicyLimits, build_actor,
-                                               build_encoder, policy_config_from_dict)
+                                               build_encoder, policy_config_from_dict, with_normalization)
 
 # --- the actors of the examples, small ------------------------------------------------------------
 
@@ -207,6 +207,22 @@ def test_config_is_the_source_of_truth():
                                                                                    "time_dim": 16}
     gmm = make_gmm_actor((4, 2), obs_dim=5, obs_steps=2, hidden_dim=8)
     assert gmm.config.obs_shape == [2, 5] and gmm.config.hidden_dim == 8 and gmm.config.obs_steps == 2
+
+
+def test_with_normalization_attaches_statistics_to_a_built_actor(tmp_path):
+    encoder = build_encoder(MLPEncoderConfig([2, 5], 8, [16]))
+    actor = make_gmm_actor((4, 2), observation_encoder=encoder, hidden_dim=8)
+    norm = _normalization(GMMPolicyConfig(action_shape=[4, 2], encoder=MLPEncoderConfig([2, 5], 8, [16])))
+    with pytest.raises(PolicyConfigError, match="does not read"):
+        with_normalization(actor, Normalization.from_stats(ObservationNormStats(mean=torch.zeros(5),
+                                                                                std=torch.ones(5)), obs_key="state"))
+    assert actor.config.normalization is None  # a refused call changes nothing
+    with_normalization(actor, norm, action_steps=2)
+    assert actor.config.normalization == norm and actor.config.action_steps == 2
+    policy = load_policy(export_policy(actor, tmp_path / "gmm"))
+    assert policy.normalization == norm and policy.action_steps == 2
+    obs = torch.randn(3, 2, 5)
+    assert torch.equal(policy(obs, deterministic=True), DeployedPolicy(actor.eval())(obs, deterministic=True))
 
 
 def test_normalisation_applied_both_ways(tmp_path):
