@@ -269,7 +269,7 @@ def test_resume_with_only_unreadable_checkpoints_is_an_error_naming_them(tmp_pat
                                                   r"the run would restart from step 0: ckpt_00000010.pt: .*pickled "
                                                   r"Python objects.*ckpt_00000020.pt: .*truncated"):
             manager.resolve_resume(True)
-    with pytest.raises(CheckpointError, match="ckpt_00000010.pt"):  # a run folder given as the resume path
+    with pytest.warns(UserWarning), pytest.raises(CheckpointError, match="ckpt_00000010.pt"):  # a run folder
         CheckpointManager(tmp_path / "elsewhere").resolve_resume(tmp_path)
     assert not manager.path_for(10).with_suffix(".ran").exists()  # refused, not run
     assert CheckpointManager(tmp_path / "fresh").resolve_resume(True) is None  # no file at all: a fresh start

@@ -248,10 +248,11 @@ class DeployedPolicy(TensorDictModuleBase):
             full = math.prod(stats.shape) == math.prod(shape) and not _trailing(stats.shape, shape)
             self._obs_norm[key] = (mean.reshape(shape if full else stats.shape), std.reshape(shape if full else
                                                                                            stats.shape), stats.eps)
-        action = self.normalization.action
-        self._action_norm = None if action is None else (torch.tensor(action.low).reshape(action.shape),
-                                                         torch.tensor(action.high).reshape(action.shape),
-                                                         action.min_range)
+        action, self._action_norm = self.normalization.action, None
+        if action is not None:  # statistics over the whole action are laid out as it; trailing ones broadcast
+            shape = action.shape if _trailing(action.shape, self.action_shape) else self.action_shape
+            self._action_norm = (torch.tensor(action.low).reshape(shape), torch.tensor(action.high).reshape(shape),
+                                 action.min_range)
         self.deterministic = deterministic
         self.metadata = dict(metadata or {})
         self.format_version = POLICY_FORMAT_VERSION
@@ -285,20 +286,19 @@ class DeployedPolicy(TensorDictModuleBase):
         entry = self._obs_norm.get(self._main_key)
         return None if entry is None else ObservationNormStats(mean=entry[0], std=entry[1], eps=entry[2])
 
-    def _action_tensor(self, name) -> torch.Tensor | None:
-        stats = self.normalization.action
-        if stats is None:
+    def _action_tensor(self, index) -> torch.Tensor | None:
+        if self._action_norm is None:
             return None
-        return torch.tensor(getattr(stats, name)).reshape(stats.shape).expand(self.action_shape).clone()
+        return self._action_norm[index].expand(self.action_shape).clone()
 
     @property
     def action_scale_low(self) -> torch.Tensor | None:
         """``low`` of the action scale, shape ``action_shape`` (``None`` without one)."""
-        return self._action_tensor("low")
+        return self._action_tensor(0)
 
     @property
     def action_scale_high(self) -> torch.Tensor | None:
-        return self._action_tensor("high")
+        return self._action_tensor(1)
 
     def _actor_bound(self, name) -> torch.Tensor | None:
         bound = getattr(self.actor, name)
