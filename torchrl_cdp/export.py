@@ -21,6 +21,8 @@ built: unknown keys are named, sizes and step counts are bounded by
 :class:`~torchrl_cdp.modules.policy_config.PolicyLimits`, numbers must be finite, and the tensors'
 shapes are compared with what the description builds (on PyTorch's meta device, no memory) before
 the actor is allocated; each failure is a :class:`PolicyFileError` naming the file and the key.
+Files of format version 1 (MLP policies exported before descriptions existed) still load.
+User guide: ``docs/export.md``.
 
 The actor is trained on normalised data: observations ``(obs - mean) / (std + eps)``
 (:class:`~torchrl_cdp.data.ObservationNormStats`) and actions min-max scaled to ``[-1, 1]``
