@@ -410,3 +410,229 @@ def test_docstring_examples(module):
     result = doctest.testmod(importlib.import_module(f"torchrl_cdp.serve.{module}"),
                              optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
+
+
+# --- issue 12: hostile messages, connection cap, shutdown, batch window ---------------------------------------
+
+def _start_cli(policy_path, *extra, preexec_fn=None):
+    """``python -m torchrl_cdp.serve`` on a free loopback port: (process, port)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    env.pop(TOKEN_ENV, None)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_cdp.serve", "--policy", str(policy_path), "--port", "0", "--deterministic",
+         "--num-threads", "1", "--log-every", "0", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env, preexec_fn=preexec_fn)
+    line = process.stdout.readline()
+    if not line.startswith("torchrl_cdp.serve: listening on ws://127.0.0.1:"):
+        process.kill()
+        raise AssertionError(f"the server did not start: {line!r} {process.stderr.read()}")
+    return process, int(line.rsplit(":", 1)[1])
+
+
+def _stop_cli(process, sig=signal.SIGTERM) -> str:
+    """Signal the server, wait for it, return its stderr."""
+    try:
+        if process.poll() is None:
+            process.send_signal(sig)
+        process.wait(timeout=30)
+        return process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        process.stdout.close()
+        process.stderr.close()
+
+
+def _peak_rss_mb(pid) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmHWM in /proc/PID/status")
+
+
+def test_hostile_message_of_many_empty_maps_does_not_block_other_clients(policy_path):
+    # 4 MiB (the default limit, not over it) of one msgpack array holding ~4.2 million empty maps: decoding all of
+    # them took 1.7 s of the event loop and 300 MB; the server must refuse it after a bounded amount of work
+    limit = 4 * 2 ** 20
+    count = limit - 5
+    hostile = b"\xdd" + count.to_bytes(4, "big") + b"\x80" * count
+    assert len(hostile) == limit
+    process, port = _start_cli(policy_path)
+    try:
+        latencies, stop = [], threading.Event()
+
+        def concurrent_client():
+            with PolicyClient(LOOPBACK, port, timeout=60) as client:
+                while not stop.is_set() and len(latencies) < 10_000:  # bounded loop
+                    start = time.perf_counter()
+                    client.infer({"observation": np.zeros(OBS)})
+                    latencies.append(time.perf_counter() - start)
+                    time.sleep(0.005)
+
+        thread = threading.Thread(target=concurrent_client)
+        thread.start()
+        _wait_for(lambda: len(latencies) >= 5, timeout=30)
+        peak_before = _peak_rss_mb(process.pid)
+        during_start = len(latencies)
+        with connect(f"ws://{LOOPBACK}:{port}", compression=None, proxy=None, max_size=None) as ws:
+            unpackb(ws.recv(timeout=30))
+            replies = []
+            for _ in range(3):
+                ws.send(hostile)
+                replies.append(unpackb(ws.recv(timeout=60)))
+        time.sleep(0.1)
+        during = latencies[during_start:]
+        stop.set()
+        thread.join(60)
+        peak_after = _peak_rss_mb(process.pid)
+    finally:
+        stop.set()
+        _stop_cli(process)
+    assert len(during) >= 3, during
+    # generous bounds: on main one such message held every other client for about 1.7 s and added 300 MB
+    assert max(during) < 0.75, f"a concurrent request waited {1000 * max(during):.0f} ms"
+    assert peak_after - peak_before < 100, f"peak RSS grew by {peak_after - peak_before:.0f} MB"
+    for reply in replies:
+        assert reply["error"]["code"] == "bad_message" and "objects" in reply["error"]["message"], reply
+
+
+def test_connection_cap_refuses_extra_clients_cleanly(policy):
+    with PolicyServer(policy, port=0, log_every_s=0, max_connections=3) as server:
+        clients = [PolicyClient(LOOPBACK, server.port, timeout=10) for _ in range(3)]
+        start = time.monotonic()
+        with pytest.raises(PolicyClientError, match="HTTP 503.*max_connections=3"):
+            PolicyClient(LOOPBACK, server.port, timeout=10)
+        assert time.monotonic() - start < 5  # refused at once, not left to time out
+        clients.pop().close()
+        _wait_for(lambda: server.stats()["connections_open"] == 2)
+        with PolicyClient(LOOPBACK, server.port, timeout=10) as client:
+            assert client.infer({"observation": np.zeros(OBS)})["action"].shape == (ACT,)
+        stats = server.stats()
+        for client in clients:
+            client.close()
+    assert stats["errors"]["too_many_connections"] >= 1 and stats["max_connections"] == 3
+
+
+def test_file_descriptor_exhaustion_is_refused_cleanly_with_bounded_logs(policy_path):
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and hard < 256:
+        pytest.skip(f"RLIMIT_NOFILE hard limit {hard} < 256")
+
+    def limit_fds():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (256, hard))
+
+    process, port = _start_cli(policy_path, "--log-level", "WARNING", preexec_fn=limit_fds)
+    flood, refused, outcome = [], 0, None
+    try:
+        for _ in range(400):  # more raw TCP connections than the server has file descriptors
+            sock = socket.socket()
+            sock.settimeout(2)
+            try:
+                sock.connect((LOOPBACK, port))
+            except OSError:
+                sock.close()
+                refused += 1
+                continue
+            flood.append(sock)
+        time.sleep(2)  # let the server's accept loop run into the limit, if it does
+        start = time.monotonic()
+        try:
+            PolicyClient(LOOPBACK, port, timeout=8).close()
+            outcome = "served"
+        except PolicyClientError as err:
+            outcome = str(err)
+        refusal_s = time.monotonic() - start
+        for sock in flood:
+            sock.close()
+        flood.clear()
+        with PolicyClient(LOOPBACK, port, timeout=30) as client:  # back to normal once the flood is gone
+            assert client.infer({"observation": np.zeros(OBS)})["action"].shape == (ACT,)
+    finally:
+        for sock in flood:
+            sock.close()
+        stderr = _stop_cli(process)
+    assert "HTTP 503" in outcome and refusal_s < 5, (outcome, refusal_s)
+    # on main: about 3000 tracebacks per second ('socket.accept() out of system resource')
+    assert stderr.count("out of system resource") <= 5 and stderr.count("Traceback") == 0, stderr[-3000:]
+    assert len(stderr) < 20_000, len(stderr)
+
+
+def test_accept_errors_are_logged_at_most_once_per_interval(policy, caplog):
+    import asyncio
+    import errno
+
+    server = PolicyServer(policy, port=0, log_every_s=0)
+    loop = asyncio.new_event_loop()
+    try:
+        server._install_exception_handler(loop)
+        with caplog.at_level("WARNING", logger="torchrl_cdp.serve"):
+            for _ in range(1000):
+                loop.call_exception_handler({"message": "socket.accept() out of system resource",
+                                             "exception": OSError(errno.EMFILE, "Too many open files")})
+    finally:
+        loop.close()
+    lines = [r for r in caplog.records if "accept" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].exc_info is None and "file descriptors" in lines[0].getMessage()
+
+
+def test_shutdown_answers_pipelined_requests(policy):
+    server = PolicyServer(SlowPolicy(policy, delay=0.3), port=0, deterministic=True, log_every_s=0).start()
+    obs = [np.full(OBS, i, np.float32) for i in range(4)]
+    try:
+        with connect(f"ws://{LOOPBACK}:{server.port}", compression=None, proxy=None) as ws:
+            unpackb(ws.recv(timeout=10))
+            for i in range(4):  # pipelined: all sent before the first reply
+                ws.send(packb({"observation": obs[i], "request_id": i}))
+            _wait_for(lambda: server.stats()["in_flight"] == 1)
+            time.sleep(0.1)  # the other three frames have reached the server
+            stopper = threading.Thread(target=server.stop)
+            stopper.start()  # what SIGINT / SIGTERM do in the CLI
+            replies = [unpackb(ws.recv(timeout=20)) for _ in range(4)]
+            with pytest.raises(ConnectionClosed) as info:
+                ws.recv(timeout=20)
+            stopper.join(30)
+    finally:
+        server.stop()
+    for i, reply in enumerate(replies):
+        assert reply.get("request_id") == i and "action" in reply, reply
+        np.testing.assert_allclose(reply["action"], _expected(policy, obs[i]), atol=1e-5)
+    assert info.value.rcvd.code == 1001
+
+
+def test_cli_sigterm_answers_pipelined_requests(tmp_path, policy):
+    torch.manual_seed(0)  # a policy slow enough that SIGTERM lands while the first request is computed
+    actor = ContractiveDiffusionActor(ACT, OBS, num_steps=400, denoiser_kwargs=dict(hidden_dim=256))
+    slow = load_policy(export_policy(actor, tmp_path / "slow.safetensors"))
+    process, port = _start_cli(tmp_path / "slow.safetensors", "--max-batch", "32")
+    batch = np.random.default_rng(0).normal(size=(32, OBS)).astype(np.float32)
+    try:
+        with connect(f"ws://{LOOPBACK}:{port}", compression=None, proxy=None) as ws:
+            unpackb(ws.recv(timeout=30))
+            start = time.perf_counter()
+            for i in range(3):
+                ws.send(packb({"observation": batch + i, "request_id": i}))
+            time.sleep(0.05)
+            process.send_signal(signal.SIGTERM)
+            replies = [unpackb(ws.recv(timeout=60)) for _ in range(3)]
+            elapsed = time.perf_counter() - start
+    finally:
+        stderr = _stop_cli(process)
+    assert process.returncode == 0, stderr
+    for i, reply in enumerate(replies):
+        assert reply.get("request_id") == i and "action" in reply, (reply, elapsed)
+        np.testing.assert_allclose(reply["action"], slow.act(batch + i, deterministic=True), atol=1e-4)
+
+
+def test_batch_window_does_not_wait_for_idle_connections(policy):
+    window_ms = 100.0  # large, so that waiting for it is unmistakable in the server's own timing
+    with PolicyServer(policy, port=0, deterministic=True, log_every_s=0, batch_window_ms=window_ms) as server:
+        idle = [PolicyClient(LOOPBACK, server.port) for _ in range(8)]
+        with PolicyClient(LOOPBACK, server.port) as client:
+            queue_ms = [client.infer({"observation": np.full(OBS, i)})["server_timing"]["queue_ms"] for i in range(6)]
+        for connection in idle:
+            connection.close()
+    # on main each request waited the whole window because 8 other connections were open
+    assert float(np.median(queue_ms)) < window_ms / 2, queue_ms
