@@ -525,19 +525,26 @@ def test_file_descriptor_exhaustion_is_refused_cleanly_with_bounded_logs(policy_
         resource.setrlimit(resource.RLIMIT_NOFILE, (256, hard))
 
     process, port = _start_cli(policy_path, "--log-level", "WARNING", preexec_fn=limit_fds)
-    flood, refused, outcome = [], 0, None
+    upgrade = (b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+               b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    flood, refused, failed = [], [], []
     try:
-        for _ in range(400):  # more raw TCP connections than the server has file descriptors
+        for _ in range(300):  # more websocket connections than the server has file descriptors; stops at a failure
             sock = socket.socket()
-            sock.settimeout(2)
+            sock.settimeout(5)
             try:
                 sock.connect((LOOPBACK, port))
-            except OSError:
+                sock.sendall(upgrade)
+                head = sock.recv(4096)
+            except OSError as err:
                 sock.close()
-                refused += 1
-                continue
-            flood.append(sock)
-        time.sleep(2)  # let the server's accept loop run into the limit, if it does
+                failed.append(repr(err))
+                break
+            if head.startswith(b"HTTP/1.1 101"):
+                flood.append(sock)
+            else:
+                refused.append(head)
+                sock.close()
         start = time.monotonic()
         try:
             PolicyClient(LOOPBACK, port, timeout=8).close()
@@ -547,13 +554,17 @@ def test_file_descriptor_exhaustion_is_refused_cleanly_with_bounded_logs(policy_
         refusal_s = time.monotonic() - start
         for sock in flood:
             sock.close()
+        opened = len(flood)
         flood.clear()
         with PolicyClient(LOOPBACK, port, timeout=30) as client:  # back to normal once the flood is gone
             assert client.infer({"observation": np.zeros(OBS)})["action"].shape == (ACT,)
+            cap = client.metadata["max_connections"]
     finally:
         for sock in flood:
             sock.close()
         stderr = _stop_cli(process)
+    assert not failed and opened == cap and len(refused) == 300 - cap, (failed, opened, cap, len(refused))
+    assert all(head.startswith(b"HTTP/1.1 503") and b"max_connections" in head for head in refused), refused[:1]
     assert "HTTP 503" in outcome and refusal_s < 5, (outcome, refusal_s)
     # on main: about 3000 tracebacks per second ('socket.accept() out of system resource')
     assert stderr.count("out of system resource") <= 5 and stderr.count("Traceback") == 0, stderr[-3000:]

@@ -69,7 +69,9 @@ class PolicyClient:
             if status == 401:
                 raise PolicyServerError("unauthorized", f"{self.url} refused the connection (HTTP 401): "
                                         f"{'wrong token' if token else 'it requires a token'}") from None
-            raise PolicyClientError(f"{self.url} refused the websocket handshake with HTTP {status}") from None
+            body = (err.response.body or b"").decode("utf-8", "replace").strip()[:300]
+            raise PolicyClientError(f"{self.url} refused the websocket handshake with HTTP {status}"
+                                    + (f": {body}" if body else "")) from None
         except (OSError, TimeoutError, WebSocketException) as err:
             raise PolicyClientError(f"cannot connect to {self.url}: {type(err).__name__}: {err}") from None
         self._ids = itertools.count()

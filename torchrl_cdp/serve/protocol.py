@@ -20,8 +20,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-__all__ = ["PROTOCOL", "PROTOCOL_VERSION", "ERROR_CODES", "ProtocolError", "InferRequest", "packb", "unpackb",
-           "error_message", "parse_request"]
+__all__ = ["PROTOCOL", "PROTOCOL_VERSION", "ERROR_CODES", "MAX_OBJECTS", "MAX_DEPTH", "ProtocolError", "InferRequest",
+           "check_structure", "packb", "unpackb", "error_message", "parse_request"]
 
 PROTOCOL = "torchrl_cdp.serve"
 PROTOCOL_VERSION = 1
@@ -33,6 +33,10 @@ REQUEST_KEYS = {"type", "observation", "request_id", "options"}
 OPTION_KEYS = {"deterministic", "num_samples"}
 MAX_REQUEST_ID_CHARS = 128
 MAX_NDIM = 16
+#: most msgpack objects (maps, arrays, strings, numbers ... each counts one) in a request; a request has about 20
+MAX_OBJECTS = 1024
+#: deepest nesting of maps and arrays in a request; a request nests 4 deep (request, observation, array, shape)
+MAX_DEPTH = 8
 
 # plain numeric dtypes only (no object, void, structured or sub-array dtypes), either byte order
 _NUMERIC = (np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64,
@@ -94,6 +98,74 @@ def _decode(obj: dict):
         except (TypeError, ValueError, OverflowError) as err:
             raise ProtocolError("bad_message", f"bad numpy scalar: {err}") from None
     return obj
+
+
+# msgpack type bytes -> (length bytes to read, then: "skip" that many payload bytes / "fixed" payload / ...)
+_FIXED = {0xc0: 0, 0xc2: 0, 0xc3: 0, 0xca: 4, 0xcb: 8, 0xcc: 1, 0xcd: 2, 0xce: 4, 0xcf: 8, 0xd0: 1, 0xd1: 2,
+          0xd2: 4, 0xd3: 8, 0xd4: 2, 0xd5: 3, 0xd6: 5, 0xd7: 9, 0xd8: 17}
+_SIZED = {0xc4: 1, 0xc5: 2, 0xc6: 4, 0xd9: 1, 0xda: 2, 0xdb: 4}  # bin / str: length, then payload
+_EXT = {0xc7: 1, 0xc8: 2, 0xc9: 4}  # ext: length, type byte, payload
+_CONTAINERS = {0xdc: (2, 1), 0xdd: (4, 1), 0xde: (2, 2), 0xdf: (4, 2)}  # array / map: length, children per entry
+
+
+def check_structure(data: bytes, *, max_objects: int = MAX_OBJECTS, max_depth: int = MAX_DEPTH) -> int:
+    """Walk the msgpack structure of ``data`` without building it; returns its object count.
+
+    The walk reads type bytes and lengths only (payloads are skipped), and stops at the first
+    object past ``max_objects`` or the first container past ``max_depth``: its cost is bounded by
+    the limits, not by the message's size (a 4 MiB frame can hold four million empty maps).
+
+    Raises:
+        ProtocolError: ``bad_message`` naming the limit exceeded, or where the bytes stop being msgpack.
+    """
+    view = memoryview(data)
+    size, pos, objects = len(view), 0, 0
+    remaining = [1]  # children still expected at each open nesting level; the top holds one object
+    while remaining:
+        if remaining[-1] == 0:
+            remaining.pop()
+            continue
+        remaining[-1] -= 1
+        objects += 1
+        if objects > max_objects:
+            raise ProtocolError("bad_message", f"message holds more than {max_objects} msgpack objects "
+                                               "(a request holds a few dozen)")
+        if pos >= size:
+            raise ProtocolError("bad_message", f"not a msgpack message (truncated at byte {pos})")
+        byte = view[pos]
+        pos += 1
+        children = 0
+        if byte <= 0x7f or byte >= 0xe0:  # fixints
+            continue
+        if byte <= 0x8f:
+            children = 2 * (byte & 0x0f)
+        elif byte <= 0x9f:
+            children = byte & 0x0f
+        elif byte <= 0xbf:
+            pos += byte & 0x1f
+        elif byte in _FIXED:
+            pos += _FIXED[byte]
+        elif byte in _SIZED or byte in _EXT:
+            width = _SIZED.get(byte) or _EXT[byte]
+            pos += width + int.from_bytes(view[pos: pos + width], "big") + (byte in _EXT)
+        elif byte in _CONTAINERS:
+            width, per_entry = _CONTAINERS[byte]
+            children = per_entry * int.from_bytes(view[pos: pos + width], "big")
+            pos += width
+        else:
+            raise ProtocolError("bad_message", f"not a msgpack message (type byte 0x{byte:02x} at byte {pos - 1})")
+        if children:
+            if objects + children > max_objects:  # refused on the header, before reading its entries
+                raise ProtocolError("bad_message", f"message holds more than {max_objects} msgpack objects "
+                                                   f"(a container declares {children} entries)")
+            if len(remaining) >= max_depth:
+                raise ProtocolError("bad_message", f"message nests maps and arrays deeper than {max_depth} levels")
+            remaining.append(children)
+    if pos > size:
+        raise ProtocolError("bad_message", f"not a msgpack message (truncated: {pos} bytes needed, {size} given)")
+    if pos < size:
+        raise ProtocolError("bad_message", f"not one msgpack message ({size - pos} trailing bytes after it)")
+    return objects
 
 
 def packb(message: Any) -> bytes:
@@ -158,6 +230,7 @@ def parse_request(data, *, obs_shape: tuple[int, ...], max_batch: int, max_messa
     if len(data) > max_message_bytes:
         raise ProtocolError("message_too_large",
                             f"message of {len(data)} bytes exceeds max_message_bytes={max_message_bytes}")
+    check_structure(data)  # bounded work before anything is built
     message = unpackb(bytes(data))
     if not isinstance(message, dict):
         raise ProtocolError("bad_message", f"a request is a msgpack map, got {type(message).__name__}")
