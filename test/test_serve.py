@@ -21,8 +21,9 @@ from websockets.sync.client import connect
 from torchrl_cdp import ContractiveDiffusionActor
 from torchrl_cdp.data import ObservationNormStats
 from torchrl_cdp.export import export_policy, load_policy
-from torchrl_cdp.serve import (ERROR_CODES, PROTOCOL, PolicyClient, PolicyClientError, PolicyServer,
-                               PolicyServerError, ServeConfigError, check_bind_address, is_loopback, packb, unpackb)
+from torchrl_cdp.serve import (ERROR_CODES, PROTOCOL, ActionQueue, ObservationHistory, PolicyClient, PolicyClientError,
+                               PolicyServer, PolicyServerError, ServeConfigError, check_bind_address, is_loopback, packb,
+                               unpackb)
 from torchrl_cdp.serve.__main__ import main, parse_args
 from torchrl_cdp.serve.server import TOKEN_ENV
 
@@ -647,3 +648,101 @@ def test_batch_window_does_not_wait_for_idle_connections(policy):
             connection.close()
     # on main each request waited the whole window because 8 other connections were open
     assert float(np.median(queue_ms)) < window_ms / 2, queue_ms
+
+
+# --- issue 12: chunked policies and the client-side action queue -------------------------------------------------
+
+def _numbered_chunks(horizon, action_dim=2):
+    """A fake chunked policy: query q answers chunk[j] = 100 q + j (every action dimension), and counts queries."""
+    calls = []
+
+    def policy(observation):
+        q = len(calls)
+        calls.append(observation)
+        return np.repeat((100.0 * q + np.arange(horizon))[:, None], action_dim, axis=1)
+
+    return policy, calls
+
+
+def test_action_queue_receding_horizon():
+    policy, calls = _numbered_chunks(horizon=5)
+    queue = ActionQueue(policy, action_steps=3)
+    executed = [queue(t)[0] for t in range(8)]
+    assert executed == [0, 1, 2, 100, 101, 102, 200, 201]
+    assert calls == [0, 3, 6] and queue.num_queries == 3 and len(queue.latencies_ms) == 3
+    queue.reset()  # a new episode queries at once
+    assert queue(99)[0] == 300 and calls[-1] == 99
+    one_action = ActionQueue(lambda obs: np.array([obs, -obs], np.float32), action_steps=1)  # an unchunked policy
+    assert [one_action(t).tolist() for t in range(3)] == [[0, 0], [1, -1], [2, -2]]
+    with pytest.raises(ValueError, match="horizon >= action_steps=6"):
+        ActionQueue(_numbered_chunks(horizon=5)[0], action_steps=6)(0)
+    with pytest.raises(ValueError, match="action_steps must be an int >= 1"):
+        ActionQueue(policy, action_steps=0)
+    with pytest.raises(ValueError, match="temporal_ensemble_coef"):
+        ActionQueue(policy, action_steps=1, temporal_ensemble_coef=float("nan"))
+
+
+@pytest.mark.parametrize("coef", [0.0, 0.01, 0.5])
+def test_action_queue_temporal_ensembling(coef):
+    horizon, steps = 4, 10
+    policy, calls = _numbered_chunks(horizon)
+    queue = ActionQueue(policy, action_steps=1, temporal_ensemble_coef=coef)
+    for t in range(steps):
+        got = queue(t)
+        # chunks queried at steps q = max(0, t - horizon + 1) .. t all cover step t; chunk q says 100 q + (t - q)
+        starts = np.arange(max(0, t - horizon + 1), t + 1)
+        weights = np.exp(-coef * np.arange(len(starts)))  # oldest first, ACT's exp(-m i)
+        want = (weights * (100.0 * starts + (t - starts))).sum() / weights.sum()
+        np.testing.assert_allclose(got, [want, want], rtol=1e-6)
+    assert len(calls) == steps
+    # every 2 steps, chunks of 4: two chunks cover most steps
+    policy, calls = _numbered_chunks(horizon)
+    queue = ActionQueue(policy, action_steps=2, temporal_ensemble_coef=coef)
+    got = [float(queue(t)[0]) for t in range(4)]
+    w = np.exp(-coef * np.arange(2))
+    assert got[:2] == [0.0, 1.0] and len(calls) == 2
+    np.testing.assert_allclose(got[2:], [(w[0] * 2 + w[1] * 100) / w.sum(), (w[0] * 3 + w[1] * 101) / w.sum()])
+
+
+def test_observation_history():
+    history = ObservationHistory(3)
+    assert history.reset(np.array([1.0])).tolist() == [[1.0]] * 3
+    history.append([2.0])
+    assert history.append([3.0]).tolist() == [[1.0], [2.0], [3.0]]
+    assert history.append([4.0]).tolist() == [[2.0], [3.0], [4.0]]
+    with pytest.raises(ValueError, match="steps must be an int >= 1"):
+        ObservationHistory(0)
+
+
+@pytest.fixture(scope="module")
+def chunked_policy_path(tmp_path_factory):
+    torch.manual_seed(1)  # observation history 2 x 5, action chunks 6 x 3 (the imitation example's layout)
+    actor = ContractiveDiffusionActor((6, 3), (2, 5), num_steps=4, action_low=-1.0, action_high=1.0,
+                                      denoiser_type="residual_mlp", denoiser_kwargs=dict(hidden_dim=32))
+    path = tmp_path_factory.mktemp("chunked") / "chunked.safetensors"
+    return export_policy(actor, path, action_scale=(-3.0, 3.0))
+
+
+def test_chunked_policy_reply_carries_the_chunk_and_the_queue_runs_it(chunked_policy_path):
+    policy = load_policy(chunked_policy_path)
+    rng = np.random.default_rng(4)
+    observations = [rng.normal(size=5).astype(np.float32) for _ in range(7)]
+    with PolicyServer(policy, port=0, deterministic=True, log_every_s=0) as server:
+        with PolicyClient(LOOPBACK, server.port) as client:
+            assert client.metadata["action"]["shape"] == [6, 3] and client.metadata["action"]["chunk_horizon"] == 6
+            assert client.metadata["observation"]["shape"] == [2, 5]
+            history = ObservationHistory(2)
+            window = history.reset(observations[0])
+            reply = client.infer({"observation": window})
+            assert reply["action"].shape == (6, 3)  # the whole chunk, raw units
+            np.testing.assert_allclose(reply["action"], _expected(policy, window), atol=1e-5)
+            queue = ActionQueue(client, action_steps=4)
+            history.reset(observations[0])
+            windows, executed = [], []
+            for t, obs in enumerate(observations):
+                window = history.append(obs) if t else history.get()
+                windows.append(window)
+                executed.append(queue(window))
+    assert queue.num_queries == 2 and queue.last_reply["action"].shape == (6, 3)
+    want = np.concatenate([_expected(policy, windows[0])[:4], _expected(policy, windows[4])[:3]])
+    np.testing.assert_allclose(np.stack(executed), want, atol=1e-5)

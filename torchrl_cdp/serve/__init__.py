@@ -4,10 +4,10 @@ The protocol (OpenPI-style msgpack-encoded numpy arrays over websocket binary fr
 metadata handshake, micro-batched inference, optional bearer token) is specified in
 ``PROTOCOL.md`` beside this file. Needs the ``serve`` extra (``websockets``, ``msgpack``).
 """
-from .client import PolicyClient, PolicyClientError, PolicyServerError
+from .client import ActionQueue, ObservationHistory, PolicyClient, PolicyClientError, PolicyServerError
 from .protocol import ERROR_CODES, PROTOCOL, PROTOCOL_VERSION, ProtocolError, packb, unpackb
 from .server import PolicyServer, ServeConfigError, check_bind_address, is_loopback
 
-__all__ = ["ERROR_CODES", "PROTOCOL", "PROTOCOL_VERSION", "PolicyClient", "PolicyClientError", "PolicyServer",
+__all__ = ["ActionQueue", "ERROR_CODES", "ObservationHistory", "PROTOCOL", "PROTOCOL_VERSION", "PolicyClient", "PolicyClientError", "PolicyServer",
            "PolicyServerError", "ProtocolError", "ServeConfigError", "check_bind_address", "is_loopback", "packb",
            "unpackb"]

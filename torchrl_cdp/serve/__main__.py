@@ -12,8 +12,8 @@ import os
 import signal
 import sys
 
-from .server import (DEFAULT_HOST, DEFAULT_MAX_BATCH, DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_PORT, TOKEN_ENV,
-                     PolicyServer, ServeConfigError, check_bind_address)
+from .server import (DEFAULT_HOST, DEFAULT_MAX_BATCH, DEFAULT_MAX_CONNECTIONS, DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_PORT,
+                     TOKEN_ENV, PolicyServer, ServeConfigError, check_bind_address)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -30,8 +30,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="most actions per policy call and per request (default %(default)s)")
     parser.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES,
                         help="largest request answered (default %(default)s)")
+    parser.add_argument("--max-connections", type=int, default=DEFAULT_MAX_CONNECTIONS,
+                        help="most open connections; more are answered HTTP 503 (default %(default)s, lowered to "
+                             "what ulimit -n leaves)")
     parser.add_argument("--batch-window-ms", type=float, default=2.0,
-                        help="how long a request waits for others to share its batch (default %(default)s)")
+                        help="how long a request may wait for recently answered clients to share its batch "
+                             "(default %(default)s)")
     parser.add_argument("--deterministic", action="store_true",
                         help="start the solver from the zero latent unless a request asks otherwise")
     parser.add_argument("--device", default="cpu", help="torch device of the policy (default %(default)s)")
@@ -61,7 +65,8 @@ def main(argv=None) -> int:
     try:
         policy = load_policy(args.policy, device=args.device)
         server = PolicyServer(policy, host=args.host, port=args.port, token=args.token, max_batch=args.max_batch,
-                              max_message_bytes=args.max_message_bytes, batch_window_ms=args.batch_window_ms,
+                              max_message_bytes=args.max_message_bytes, max_connections=args.max_connections,
+                              batch_window_ms=args.batch_window_ms,
                               deterministic=True if args.deterministic else None, log_every_s=args.log_every)
     except (CheckpointError, ServeConfigError) as err:
         print(f"torchrl_cdp.serve: {err}", file=sys.stderr)

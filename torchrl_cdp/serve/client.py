@@ -1,4 +1,6 @@
-"""Blocking client of the policy server (one connection, one request in flight at a time).
+"""Blocking client of the policy server (one connection, one request in flight at a time), and the
+client-side pieces a control loop needs for chunked policies: :class:`ActionQueue` (receding horizon,
+optional temporal ensembling) and :class:`ObservationHistory`.
 
 Example:
     >>> from torchrl_cdp import ContractiveDiffusionActor
@@ -15,7 +17,10 @@ from __future__ import annotations
 
 import contextlib
 import itertools
-from typing import Any, Mapping
+import math
+import time
+from collections import deque
+from typing import Any, Callable, Mapping
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidStatus, WebSocketException
@@ -23,7 +28,7 @@ from websockets.sync.client import connect
 
 from .protocol import PROTOCOL, PROTOCOL_VERSION, ProtocolError, packb, unpackb
 
-__all__ = ["PolicyClient", "PolicyClientError", "PolicyServerError"]
+__all__ = ["ActionQueue", "ObservationHistory", "PolicyClient", "PolicyClientError", "PolicyServerError"]
 
 
 class PolicyClientError(ConnectionError):
@@ -143,3 +148,130 @@ class PolicyClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class ObservationHistory:
+    """The last ``steps`` observations, oldest first: the input of a policy with observation history.
+
+    After :meth:`reset` the history is the first observation repeated (as in training's padding and
+    ``torchrl_cdp.envs.robosuite.evaluate_chunked_policy``).
+
+    Example:
+        >>> history = ObservationHistory(2)
+        >>> history.reset([0.0, 1.0]).tolist(), history.append([2.0, 3.0]).tolist()
+        ([[0.0, 1.0], [0.0, 1.0]], [[0.0, 1.0], [2.0, 3.0]])
+    """
+
+    def __init__(self, steps: int):
+        if not (isinstance(steps, int) and steps >= 1):
+            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+        self.steps = steps
+        self._frames: deque[np.ndarray] = deque(maxlen=steps)
+
+    def reset(self, observation) -> np.ndarray:
+        """Start a new episode at ``observation``; returns the history ``[steps, *obs_shape]``."""
+        self._frames.clear()
+        self._frames.extend([np.asarray(observation, dtype=np.float32)] * self.steps)
+        return self.get()
+
+    def append(self, observation) -> np.ndarray:
+        """Add the newest observation; returns the history ``[steps, *obs_shape]``."""
+        if not self._frames:
+            return self.reset(observation)
+        self._frames.append(np.asarray(observation, dtype=np.float32))
+        return self.get()
+
+    def get(self) -> np.ndarray:
+        if not self._frames:
+            raise RuntimeError("ObservationHistory is empty: call reset(observation) first")
+        return np.stack(self._frames)
+
+
+class ActionQueue:
+    """Execute a chunked policy one action at a time: receding horizon, optionally temporally ensembled.
+
+    Each call takes the current observation and returns the action to execute now. Every
+    ``action_steps`` calls the policy is queried for a chunk ``[horizon, action_dim]`` (a policy
+    answering one action ``[action_dim]`` is a chunk of 1). Without ensembling, the first
+    ``action_steps`` actions of each chunk are executed, then the policy is queried again
+    (receding horizon, as Diffusion Policy executes 8 of 16). With ``temporal_ensemble_coef=m``
+    every chunk still covering the current step contributes its action for that step, averaged
+    with weights ``exp(-m * i)``, ``i = 0`` for the oldest chunk (ACT's temporal ensembling,
+    Zhao et al. 2023, which queries every step, ``action_steps=1``, with ``m = 0.01``).
+
+    Args:
+        policy: a :class:`PolicyClient` (queried with ``infer({"observation": obs})``) or any
+            callable mapping an observation to a chunk.
+
+    Keyword Args:
+        action_steps: actions executed per query, ``1 <= action_steps <= horizon``.
+        temporal_ensemble_coef: ``None`` (plain receding horizon) or ``m >= 0``.
+        deterministic: passed to :meth:`PolicyClient.infer` (ignored for a callable).
+
+    Attributes:
+        latencies_ms: wall-clock time of each query (a server round trip), in ms.
+        last_reply: the last reply of a :class:`PolicyClient` (with ``server_timing``), else None.
+
+    Example:
+        >>> import numpy as np
+        >>> chunks = iter([np.arange(4.0)[:, None] + 10 * q for q in range(3)])   # chunk q: 10q .. 10q + 3
+        >>> queue = ActionQueue(lambda obs: next(chunks), action_steps=2)
+        >>> [float(queue(None)[0]) for _ in range(5)]
+        [0.0, 1.0, 10.0, 11.0, 20.0]
+    """
+
+    def __init__(self, policy: PolicyClient | Callable[[Any], Any], *, action_steps: int,
+                 temporal_ensemble_coef: float | None = None, deterministic: bool | None = None):
+        if not (isinstance(action_steps, int) and action_steps >= 1):
+            raise ValueError(f"action_steps must be an int >= 1, got {action_steps!r}")
+        if temporal_ensemble_coef is not None and not (math.isfinite(temporal_ensemble_coef)
+                                                       and temporal_ensemble_coef >= 0):
+            raise ValueError(f"temporal_ensemble_coef must be None or a finite number >= 0, "
+                             f"got {temporal_ensemble_coef!r}")
+        self.policy, self.action_steps = policy, action_steps
+        self.temporal_ensemble_coef, self.deterministic = temporal_ensemble_coef, deterministic
+        self.latencies_ms: list[float] = []
+        self.last_reply: dict[str, Any] | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stored chunks (a new episode); the next call queries the policy."""
+        self._chunks: deque[tuple[int, np.ndarray]] = deque()  # (step it starts at, chunk), oldest first
+        self._step = 0
+        self._next_query = 0
+
+    @property
+    def num_queries(self) -> int:
+        return len(self.latencies_ms)
+
+    def _query(self, observation) -> np.ndarray:
+        start = time.perf_counter()
+        if isinstance(self.policy, PolicyClient):
+            self.last_reply = self.policy.infer({"observation": observation}, deterministic=self.deterministic)
+            chunk = self.last_reply["action"]
+        else:
+            chunk = self.policy(observation)
+        self.latencies_ms.append(1000 * (time.perf_counter() - start))
+        chunk = np.asarray(chunk, dtype=np.float32)
+        if chunk.ndim == 1:
+            chunk = chunk[None]
+        if chunk.ndim != 2 or chunk.shape[0] < self.action_steps:
+            raise ValueError(f"the policy must answer a chunk [horizon, action_dim] with horizon >= action_steps="
+                             f"{self.action_steps}, got shape {list(chunk.shape)}")
+        return chunk
+
+    def __call__(self, observation) -> np.ndarray:
+        """The action ``[action_dim]`` to execute at this step (queries the policy when due)."""
+        step = self._step
+        if step >= self._next_query:
+            self._chunks.append((step, self._query(observation)))
+            self._next_query = step + self.action_steps
+        while self._chunks and self._chunks[0][0] + len(self._chunks[0][1]) <= step:
+            self._chunks.popleft()  # chunks that end before this step
+        self._step += 1
+        if self.temporal_ensemble_coef is None:
+            start, chunk = self._chunks[-1]
+            return chunk[step - start].copy()
+        candidates = np.stack([chunk[step - start] for start, chunk in self._chunks])  # oldest first
+        weights = np.exp(-self.temporal_ensemble_coef * np.arange(len(candidates)))
+        return (weights[:, None] * candidates).sum(0) / weights.sum()
