@@ -746,3 +746,52 @@ def test_chunked_policy_reply_carries_the_chunk_and_the_queue_runs_it(chunked_po
     assert queue.num_queries == 2 and queue.last_reply["action"].shape == (6, 3)
     want = np.concatenate([_expected(policy, windows[0])[:4], _expected(policy, windows[4])[:3]])
     np.testing.assert_allclose(np.stack(executed), want, atol=1e-5)
+
+
+class NamedObservationPolicy:
+    """A stand-in for an image policy: reads {"state": [2, 3] float32, "cam": [2, 4, 4, 3] uint8} and answers a
+    chunk [5, 2] computed from both (so that a mixed-up key or row shows)."""
+
+    observation_spec = {"state": ((2, 3), "float32"), "cam": ((2, 4, 4, 3), "uint8")}
+    observation_shape = {"state": (2, 3), "cam": (2, 4, 4, 3)}
+    action_shape = (5, 2)
+
+    def act(self, observation, *, deterministic=None, num_samples=None):
+        state, cam = observation["state"], observation["cam"]
+        assert state.dtype == np.float32 and cam.dtype == np.uint8
+        base = state.reshape(len(state), -1).sum(1) + cam.reshape(len(cam), -1).astype(np.float32).mean(1)
+        return (base[:, None, None] + np.arange(5)[None, :, None] * np.array([1.0, -1.0])).astype(np.float32)
+
+
+def test_named_observations_of_an_image_policy():
+    policy = NamedObservationPolicy()
+    rng = np.random.default_rng(5)
+
+    def observation(batch=()):
+        return {"state": rng.normal(size=(*batch, 2, 3)).astype(np.float32),
+                "cam": rng.integers(0, 256, size=(*batch, 2, 4, 4, 3), dtype=np.uint8)}
+
+    def want(obs):
+        return policy.act({k: v if v.ndim > len(policy.observation_shape[k]) else v[None] for k, v in obs.items()})
+
+    with PolicyServer(policy, port=0, log_every_s=0, max_batch=8) as server:
+        with PolicyClient(LOOPBACK, server.port) as client:
+            assert client.metadata["observation"] == {"keys": {"state": {"shape": [2, 3], "dtype": "float32"},
+                                                               "cam": {"shape": [2, 4, 4, 3], "dtype": "uint8"}}}
+            assert client.metadata["action"]["chunk_horizon"] == 5
+            one = observation()
+            np.testing.assert_allclose(client.infer({"observation": one})["action"], want(one)[0], rtol=1e-6)
+            batch = observation((3,))
+            np.testing.assert_allclose(client.infer({"observation": batch})["action"], want(batch), rtol=1e-6)
+            queue = ActionQueue(client, action_steps=2)
+            assert queue(one).shape == (2,) and queue.num_queries == 1
+            for bad, code in [({"state": one["state"]}, "bad_request"),  # a camera missing
+                              ({**one, "extra": one["state"]}, "bad_request"),
+                              ({**one, "cam": one["cam"].astype(np.float32)}, "bad_dtype"),  # images are uint8
+                              ({**one, "state": batch["state"]}, "bad_shape"),  # batched state, unbatched image
+                              ({**one, "state": np.full((2, 3), np.nan, np.float32)}, "non_finite")]:
+                with pytest.raises(PolicyServerError) as info:
+                    client.infer({"observation": bad})
+                assert info.value.code == code, (bad.keys(), info.value)
+            with pytest.raises(PolicyServerError, match="named observations"):
+                client.infer({"observation": one["state"]})

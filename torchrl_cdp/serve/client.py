@@ -43,6 +43,14 @@ class PolicyServerError(RuntimeError):
         self.code, self.message = code, message
 
 
+def _as_wire_array(value):
+    """float32 arrays (uint8 arrays, i.e. images, stay uint8); a mapping becomes a map of them."""
+    if isinstance(value, Mapping):
+        return {str(key): _as_wire_array(item) for key, item in value.items()}
+    array = np.asarray(value)
+    return array if array.dtype == np.uint8 else array.astype(np.float32, copy=False)
+
+
 class PolicyClient:
     """Connect to ``ws://host:port``, read the metadata handshake, then :meth:`infer`.
 
@@ -122,7 +130,9 @@ class PolicyClient:
 
     def infer(self, observation: Mapping[str, Any], *, deterministic: bool | None = None,
               num_samples: int | None = None) -> dict[str, Any]:
-        """Actions for ``{"observation": array}`` (one observation, or a batch ``[B, *obs_shape]``).
+        """Actions for ``{"observation": array}`` (one observation, or a batch ``[B, *obs_shape]``); for a
+        policy with named observations (``metadata["observation"]["keys"]``) ``{"observation": {key: array}}``,
+        images as uint8.
 
         Returns:
             ``{"action": np.ndarray, "server_timing": {"queue_ms", "infer_ms", "total_ms",
@@ -130,7 +140,7 @@ class PolicyClient:
         """
         if set(observation) != {"observation"}:
             raise ValueError(f"infer takes {{'observation': array}}, got keys {sorted(observation)}")
-        message: dict[str, Any] = {"observation": np.asarray(observation["observation"], dtype=np.float32)}
+        message: dict[str, Any] = {"observation": _as_wire_array(observation["observation"])}
         options = {k: v for k, v in (("deterministic", deterministic), ("num_samples", num_samples)) if v is not None}
         if options:
             message["options"] = options

@@ -14,6 +14,7 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -193,18 +194,36 @@ def error_message(code: str, message: str, request_id=None) -> dict[str, Any]:
 
 @dataclass
 class InferRequest:
-    """A checked ``infer`` request: ``observation`` is ``[rows, *obs_shape]`` float32."""
+    """A checked ``infer`` request: ``observation`` is ``[batch_size, *obs_shape]`` float32, or for a
+    policy with named observations a dict ``{key: [batch_size, *shape]}`` (float32, or uint8 images)."""
 
-    observation: np.ndarray
+    observation: np.ndarray | dict[str, np.ndarray]
     batched: bool
     deterministic: bool | None
     num_samples: int | None
     request_id: Any = None
+    batch_size: int = 0
 
     @property
     def rows(self) -> int:
         """Actions this request costs the batch: observations x samples."""
-        return self.observation.shape[0] * (self.num_samples or 1)
+        return self.batch_size * (self.num_samples or 1)
+
+
+#: ``{key: (shape, dtype)}`` of one observation; the key ``None`` stands for a single unnamed array
+ObservationLayout = Mapping[Any, tuple[tuple[int, ...], str]]
+
+
+def observation_layout(policy) -> tuple[dict, bool]:
+    """``(layout, named)`` of a policy: ``named`` when it reads several keys (``policy.observation_spec``,
+    ``{key: (shape, dtype)}``), else one array of ``policy.observation_shape``."""
+    spec = getattr(policy, "observation_spec", None)
+    if isinstance(spec, Mapping) and len(spec) > 1:
+        return {key: (tuple(shape), str(dtype)) for key, (shape, dtype) in spec.items()}, True
+    if isinstance(spec, Mapping) and len(spec) == 1:
+        shape, dtype = next(iter(spec.values()))
+        return {None: (tuple(shape), str(dtype))}, False
+    return {None: (tuple(policy.observation_shape), "float32")}, False
 
 
 def _request_id(message: dict):
@@ -218,8 +237,12 @@ def _request_id(message: dict):
     raise ProtocolError("bad_request", f"request_id must be an int64 or a str of at most {MAX_REQUEST_ID_CHARS} chars")
 
 
-def parse_request(data, *, obs_shape: tuple[int, ...], max_batch: int, max_message_bytes: int):
+def parse_request(data, *, obs_shape: tuple[int, ...] | None = None, max_batch: int, max_message_bytes: int,
+                  layout: ObservationLayout | None = None, named: bool = False):
     """Check one received frame; returns ``(type, request_id, InferRequest | None)``.
+
+    The observation is one float array of ``obs_shape``, or per ``layout`` (:func:`observation_layout`):
+    with ``named``, a map ``{key: ndarray}`` holding every key of the layout.
 
     Raises:
         ProtocolError: with the code and a message naming the key, shape, dtype or limit at fault.
@@ -237,13 +260,15 @@ def parse_request(data, *, obs_shape: tuple[int, ...], max_batch: int, max_messa
     request_id = None
     try:
         request_id = _request_id(message)
-        return _parse_map(message, obs_shape=obs_shape, max_batch=max_batch, request_id=request_id)
+        if layout is None:
+            layout = {None: (tuple(obs_shape), "float32")}
+        return _parse_map(message, layout=layout, named=named, max_batch=max_batch, request_id=request_id)
     except ProtocolError as err:
         err.request_id = request_id
         raise
 
 
-def _parse_map(message: dict, *, obs_shape, max_batch, request_id=None):
+def _parse_map(message: dict, *, layout, named, max_batch, request_id=None):
     unknown = set(message) - REQUEST_KEYS
     if unknown:
         raise ProtocolError("bad_request",
@@ -258,24 +283,28 @@ def _parse_map(message: dict, *, obs_shape, max_batch, request_id=None):
     if "observation" not in message:
         raise ProtocolError("bad_request", "an infer request needs the key 'observation'")
     obs = message["observation"]
-    if not isinstance(obs, np.ndarray):
-        raise ProtocolError("bad_request", f"observation must be an ndarray map, got {type(obs).__name__}")
-    if obs.dtype.kind not in _FLOAT_KINDS:
-        raise ProtocolError("bad_dtype", f"observation must be float16/float32/float64, got {obs.dtype}")
-    n = len(obs_shape)
-    if obs.shape == tuple(obs_shape):
-        batched = False
-    elif obs.ndim == n + 1 and obs.shape[1:] == tuple(obs_shape):
-        batched = True
+    if named:
+        keys = [str(key) for key in layout]
+        if not isinstance(obs, dict):
+            raise ProtocolError("bad_request", f"this policy reads named observations: observation must be a map "
+                                               f"{{key: ndarray}} with keys {keys}, got {type(obs).__name__}")
+        missing, extra = [k for k in keys if k not in obs], sorted(map(repr, set(obs) - set(keys)))
+        if missing or extra:
+            raise ProtocolError("bad_request", f"observation map must have exactly the keys {keys}; missing "
+                                               f"{missing}, unknown {extra}")
+        entries = [(key, f"observation[{key!r}]", obs[key]) for key in layout]
     else:
-        raise ProtocolError("bad_shape", f"observation must have shape {list(obs_shape)} or [batch, "
-                                         f"{', '.join(map(str, obs_shape))}], got {list(obs.shape)}")
-    with np.errstate(over="ignore"):  # float64 beyond float32's range becomes inf, refused below
-        obs = obs.astype(np.float32).reshape((-1, *obs_shape))
-    if obs.shape[0] == 0:
-        raise ProtocolError("bad_shape", "observation batch is empty")
-    if not np.isfinite(obs).all():
-        raise ProtocolError("non_finite", "observation holds NaN or infinite values (after conversion to float32)")
+        entries = [(None, "observation", obs)]
+    arrays, batch = {}, None
+    for key, name, value in entries:
+        shape, dtype = layout[key]
+        array, entry_batch = _parse_array(name, value, shape, dtype)
+        if batch is not None and entry_batch != batch:
+            raise ProtocolError("bad_shape", f"every observation entry must have the same batch: {name} has "
+                                             f"{entry_batch}, the others {batch} (None: unbatched)")
+        batch, arrays[key] = entry_batch, array
+    obs = arrays if named else arrays[None]
+    batched, batch_size = batch is not None, 1 if batch is None else batch
     options = message.get("options") or {}
     if not isinstance(options, dict) or set(options) - OPTION_KEYS:
         raise ProtocolError("bad_request", f"options must be a map with keys among {sorted(OPTION_KEYS)}, got {options!r}")
@@ -285,8 +314,35 @@ def _parse_map(message: dict, *, obs_shape, max_batch, request_id=None):
     num_samples = options.get("num_samples")
     if num_samples is not None and (type(num_samples) is not int or num_samples < 1):
         raise ProtocolError("bad_request", f"options.num_samples must be an int >= 1 or nil, got {num_samples!r}")
-    request = InferRequest(obs, batched, deterministic, num_samples, request_id)
+    request = InferRequest(obs, batched, deterministic, num_samples, request_id, batch_size)
     if request.rows > max_batch:
-        raise ProtocolError("batch_too_large", f"request asks for {request.rows} actions (batch {obs.shape[0]} x "
+        raise ProtocolError("batch_too_large", f"request asks for {request.rows} actions (batch {batch_size} x "
                                                f"num_samples {num_samples or 1}), more than max_batch={max_batch}")
     return kind, request_id, request
+
+
+def _parse_array(name: str, value, shape: tuple[int, ...], dtype: str) -> tuple[np.ndarray, int | None]:
+    """One observation entry checked against its shape and dtype: ``([batch, *shape] array, batch or None)``."""
+    if not isinstance(value, np.ndarray):
+        raise ProtocolError("bad_request", f"{name} must be an ndarray map, got {type(value).__name__}")
+    if dtype == "uint8":
+        if value.dtype != np.uint8:
+            raise ProtocolError("bad_dtype", f"{name} must be uint8 (an image), got {value.dtype}")
+    elif value.dtype.kind not in _FLOAT_KINDS:
+        raise ProtocolError("bad_dtype", f"{name} must be float16/float32/float64, got {value.dtype}")
+    if value.shape == tuple(shape):
+        batch = None
+    elif value.ndim == len(shape) + 1 and value.shape[1:] == tuple(shape):
+        batch = value.shape[0]
+    else:
+        raise ProtocolError("bad_shape", f"{name} must have shape {list(shape)} or [batch, "
+                                         f"{', '.join(map(str, shape))}], got {list(value.shape)}")
+    if batch == 0:
+        raise ProtocolError("bad_shape", f"{name}: observation batch is empty")
+    if dtype == "uint8":
+        return value.reshape((-1, *shape)), batch
+    with np.errstate(over="ignore"):  # float64 beyond float32's range becomes inf, refused below
+        array = value.astype(np.float32).reshape((-1, *shape))
+    if not np.isfinite(array).all():
+        raise ProtocolError("non_finite", f"{name} holds NaN or infinite values (after conversion to float32)")
+    return array, batch

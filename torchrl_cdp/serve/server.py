@@ -39,7 +39,8 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from ..checkpoint import _package_version
-from .protocol import PROTOCOL, PROTOCOL_VERSION, InferRequest, ProtocolError, error_message, packb, parse_request
+from .protocol import (PROTOCOL, PROTOCOL_VERSION, InferRequest, ProtocolError, error_message, observation_layout, packb,
+                       parse_request)
 
 __all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_MAX_BATCH", "DEFAULT_MAX_CONNECTIONS", "DEFAULT_MAX_MESSAGE_BYTES",
            "TOKEN_ENV", "PolicyServer", "ServeConfigError", "check_bind_address", "is_loopback"]
@@ -282,6 +283,7 @@ class PolicyServer:
         self.log_every_s, self.drain_timeout_s = log_every_s, drain_timeout_s
         self._requested_port = port
         self.port: int | None = None
+        self._layout, self._named = observation_layout(policy)
         self.metadata = self._make_metadata()
         self._stats = _Stats()
         self._pending: deque[_Pending] = deque()
@@ -295,6 +297,13 @@ class PolicyServer:
         self._ready = threading.Event()
         self._thread_error: BaseException | None = None
 
+    def _observation_metadata(self) -> dict[str, Any]:
+        if self._named:
+            return {"keys": {str(key): {"shape": list(shape), "dtype": dtype}
+                             for key, (shape, dtype) in self._layout.items()}}
+        shape, dtype = self._layout[None]
+        return {"shape": list(shape), "dtype": dtype}
+
     def _make_metadata(self) -> dict[str, Any]:
         low, high = getattr(self.policy, "action_low", None), getattr(self.policy, "action_high", None)
         actor = getattr(self.policy, "actor", None)
@@ -305,7 +314,7 @@ class PolicyServer:
             "torchrl_cdp_version": _package_version(),
             "policy_format_version": getattr(self.policy, "format_version", None),
             "policy_library_version": getattr(self.policy, "library_version", None),
-            "observation": {"shape": list(self.policy.observation_shape), "dtype": "float32"},
+            "observation": self._observation_metadata(),
             "action": {"shape": list(self.policy.action_shape), "dtype": "float32",
                        "low": None if low is None else low.cpu().numpy().astype(np.float32),
                        "high": None if high is None else high.cpu().numpy().astype(np.float32),
@@ -370,7 +379,7 @@ class PolicyServer:
         batcher = asyncio.create_task(self._batch_loop(executor))
         reporter = asyncio.create_task(self._report_loop()) if self.log_every_s > 0 else None
         logger.info("serving %s on %s (observation %s -> action %s, max_batch %d, window %.1f ms, auth %s)",
-                    type(self.policy).__name__, self.url, list(self.policy.observation_shape),
+                    type(self.policy).__name__, self.url, self.metadata["observation"],
                     list(self.policy.action_shape), self.max_batch, 1000 * self.batch_window_s,
                     "token" if self.token else "none (loopback)")
         self._ready.set()
@@ -499,7 +508,7 @@ class PolicyServer:
 
     async def _answer(self, data, received: float) -> dict[str, Any]:
         try:
-            kind, request_id, request = parse_request(data, obs_shape=tuple(self.policy.observation_shape),
+            kind, request_id, request = parse_request(data, layout=self._layout, named=self._named,
                                                       max_batch=self.max_batch, max_message_bytes=self.max_message_bytes)
         except ProtocolError as err:
             self._stats.errors[err.code] += 1
@@ -573,31 +582,36 @@ class PolicyServer:
             groups.setdefault((self._resolve_deterministic(item.request), item.request.num_samples), []).append(item)
         for (deterministic, num_samples), group in groups.items():
             started = time.perf_counter()
-            observation = np.concatenate([item.request.observation for item in group])
+            count = sum(item.request.batch_size for item in group)
+            if self._named:
+                observation = {key: np.concatenate([item.request.observation[key] for item in group])
+                               for key in self._layout}
+            else:
+                observation = np.concatenate([item.request.observation for item in group])
             try:
                 actions = await loop.run_in_executor(executor, self._infer, observation, deterministic, num_samples)
             except Exception as err:  # noqa: BLE001 - every request of the group gets the error, the server goes on
-                logger.exception("policy call failed on a batch of %d observations", observation.shape[0])
+                logger.exception("policy call failed on a batch of %d observations", count)
                 for item in group:
                     self._stats.errors["internal"] += 1
                     if not item.future.done():
                         item.future.set_result(error_message("internal", f"policy call failed: {type(err).__name__}: {err}"))
                 continue
             infer_ms = 1000 * (time.perf_counter() - started)
-            rows = observation.shape[0] * (num_samples or 1)
+            rows = count * (num_samples or 1)
             self._stats.batches += 1
             self._stats.batch_rows += rows
             self._stats.max_batch_rows = max(self._stats.max_batch_rows, rows)
             offset = 0
             for item in group:
-                count = item.request.observation.shape[0]
+                count = item.request.batch_size
                 timing = {"queue_ms": 1000 * (started - item.received), "infer_ms": infer_ms, "batch_rows": rows,
                           "batch_requests": len(group)}
                 if not item.future.done():
                     item.future.set_result({"action": actions[offset: offset + count], "timing": timing})
                 offset += count
 
-    def _infer(self, observation: np.ndarray, deterministic: bool | None, num_samples: int | None) -> np.ndarray:
+    def _infer(self, observation: np.ndarray | dict[str, np.ndarray], deterministic: bool | None, num_samples: int | None) -> np.ndarray:
         actions = self.policy.act(observation, deterministic=deterministic, num_samples=num_samples)
         return np.ascontiguousarray(actions, dtype=np.float32)
 
