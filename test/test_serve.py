@@ -795,3 +795,17 @@ def test_named_observations_of_an_image_policy():
                 assert info.value.code == code, (bad.keys(), info.value)
             with pytest.raises(PolicyServerError, match="named observations"):
                 client.infer({"observation": one["state"]})
+
+
+def test_serving_guide_examples_run(tmp_path, monkeypatch):
+    """The python blocks of docs/serving.md that need no robot (export, and the in-process server) run as written."""
+    import re
+
+    blocks = re.findall(r"```python\n(.*?)```", (REPO / "docs" / "serving.md").read_text(), flags=re.S)
+    runnable = [block for block in blocks if "env_reset" not in block]  # the robot loop needs a robot
+    assert len(runnable) == 2
+    monkeypatch.chdir(tmp_path)
+    namespace = {}
+    for block in runnable:
+        exec(compile(block, "docs/serving.md", "exec"), namespace)  # noqa: S102 - the repository's own docs
+    assert namespace["queue"].num_queries == 2
