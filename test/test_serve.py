@@ -22,8 +22,8 @@ from torchrl_cdp import ContractiveDiffusionActor
 from torchrl_cdp.data import ObservationNormStats
 from torchrl_cdp.export import export_policy, load_policy
 from torchrl_cdp.serve import (ERROR_CODES, PROTOCOL, ActionQueue, ObservationHistory, PolicyClient, PolicyClientError,
-                               PolicyServer, PolicyServerError, ServeConfigError, check_bind_address, is_loopback, packb,
-                               unpackb)
+                               PolicyServer, PolicyServerError, ServeConfigError, check_bind_address, is_loopback,
+                               packb, unpackb)
 from torchrl_cdp.serve.__main__ import main, parse_args
 from torchrl_cdp.serve.server import TOKEN_ENV
 

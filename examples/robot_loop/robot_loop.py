@@ -41,7 +41,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--policy", type=Path, default=None,
                         help="an exported chunked policy (observation [obs_steps, 19] -> action [horizon, 7]); "
                              "default: train one here and export it to --out")
-    parser.add_argument("--out", type=Path, default=Path("lift_chunked.safetensors"), help="where the trained policy goes")
+    parser.add_argument("--out", type=Path, default=Path("lift_chunked.safetensors"),
+                        help="where the trained policy goes")
     parser.add_argument("--demos", type=int, default=20, help="scripted Lift demos to train on (generated once)")
     parser.add_argument("--root", type=Path, default=None, help="folder of generated datasets (default: the cache)")
     parser.add_argument("--train-steps", type=int, default=1500)
@@ -89,8 +90,8 @@ def train_policy(args) -> Path:
     # the actor saw normalised observations (per dimension, the same at every history step) and actions in
     # [-1, 1]: the exported policy carries both maps, so the server takes and gives env units
     stats = dataset.obs_stats
-    obs_stats = ObservationNormStats(mean=stats.mean.expand(args.obs_steps, -1), std=stats.std.expand(args.obs_steps, -1),
-                                     eps=stats.eps)
+    obs_stats = ObservationNormStats(mean=stats.mean.expand(args.obs_steps, -1),
+                                     std=stats.std.expand(args.obs_steps, -1), eps=stats.eps)
     normalizer = dataset.action_normalizer
     constant = (normalizer.high - normalizer.low) < normalizer.min_range  # only shifted: keep low there
     low = torch.where(constant, normalizer.low - 1e-3, normalizer.low)

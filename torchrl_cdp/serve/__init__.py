@@ -8,6 +8,6 @@ from .client import ActionQueue, ObservationHistory, PolicyClient, PolicyClientE
 from .protocol import ERROR_CODES, PROTOCOL, PROTOCOL_VERSION, ProtocolError, packb, unpackb
 from .server import PolicyServer, ServeConfigError, check_bind_address, is_loopback
 
-__all__ = ["ActionQueue", "ERROR_CODES", "ObservationHistory", "PROTOCOL", "PROTOCOL_VERSION", "PolicyClient", "PolicyClientError", "PolicyServer",
-           "PolicyServerError", "ProtocolError", "ServeConfigError", "check_bind_address", "is_loopback", "packb",
-           "unpackb"]
+__all__ = ["ActionQueue", "ERROR_CODES", "ObservationHistory", "PROTOCOL", "PROTOCOL_VERSION", "PolicyClient",
+           "PolicyClientError", "PolicyServer", "PolicyServerError", "ProtocolError", "ServeConfigError",
+           "check_bind_address", "is_loopback", "packb", "unpackb"]

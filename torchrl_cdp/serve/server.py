@@ -1,9 +1,12 @@
 """Websocket policy server with micro-batching (protocol: ``PROTOCOL.md`` beside this file).
 
-One asyncio loop owns the sockets; one worker thread runs the policy. Requests that arrive
-within ``batch_window_ms`` of the oldest waiting one (and any that queued while the previous
-batch ran) are stacked into one :meth:`DeployedPolicy.act` call of at most ``max_batch`` actions,
-and the actions are scattered back to their connections.
+One asyncio loop owns the sockets; one worker thread runs the policy. When the worker is free,
+every waiting request is stacked into one :meth:`DeployedPolicy.act` call of at most
+``max_batch`` actions (waiting up to ``batch_window_ms`` only for connections answered within
+that window, never for idle ones), and the actions are scattered back to their connections.
+Each request's msgpack structure is walked with bounded work before it is decoded
+(``protocol.check_structure``), sockets are capped (``max_connections``, ``HTTP 503`` beyond),
+and a shutdown answers every request already read before closing the connections.
 
 Example:
     >>> from torchrl_cdp import ContractiveDiffusionActor
@@ -39,8 +42,8 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from ..checkpoint import _package_version
-from .protocol import (PROTOCOL, PROTOCOL_VERSION, InferRequest, ProtocolError, error_message, observation_layout, packb,
-                       parse_request)
+from .protocol import (PROTOCOL, PROTOCOL_VERSION, InferRequest, ProtocolError, error_message, observation_layout,
+                       packb, parse_request)
 
 __all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_MAX_BATCH", "DEFAULT_MAX_CONNECTIONS", "DEFAULT_MAX_MESSAGE_BYTES",
            "TOKEN_ENV", "PolicyServer", "ServeConfigError", "check_bind_address", "is_loopback"]
@@ -263,7 +266,8 @@ class PolicyServer:
 
     def __init__(self, policy, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, token: str | None = None,
                  max_batch: int = DEFAULT_MAX_BATCH, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 max_connections: int = DEFAULT_MAX_CONNECTIONS, batch_window_ms: float = 2.0, deterministic: bool | None = None, log_every_s: float = 30.0,
+                 max_connections: int = DEFAULT_MAX_CONNECTIONS, batch_window_ms: float = 2.0,
+                 deterministic: bool | None = None, log_every_s: float = 30.0,
                  drain_timeout_s: float = 10.0):
         check_bind_address(host, token)
         if not (isinstance(max_batch, int) and max_batch >= 1):
@@ -611,7 +615,8 @@ class PolicyServer:
                     item.future.set_result({"action": actions[offset: offset + count], "timing": timing})
                 offset += count
 
-    def _infer(self, observation: np.ndarray | dict[str, np.ndarray], deterministic: bool | None, num_samples: int | None) -> np.ndarray:
+    def _infer(self, observation: np.ndarray | dict[str, np.ndarray], deterministic: bool | None,
+               num_samples: int | None) -> np.ndarray:
         actions = self.policy.act(observation, deterministic=deterministic, num_samples=num_samples)
         return np.ascontiguousarray(actions, dtype=np.float32)
 
