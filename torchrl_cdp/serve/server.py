@@ -538,12 +538,11 @@ class PolicyServer:
     def _pending_rows(self) -> int:
         return sum(p.request.rows for p in self._pending)
 
-    def _expected_until(self, now: float) -> float:
-        """Until when a request may still come from a connection answered less than a window ago and idle
-        since (``-inf`` when none is expected)."""
-        recent = [state.last_reply for state in self._connections.values()
-                  if not state.busy and now - state.last_reply < self.batch_window_s]
-        return max(recent, default=-math.inf) + self.batch_window_s
+    def _expecting(self, oldest: float) -> bool:
+        """Whether a connection without a request waiting got its reply less than a window before the
+        oldest waiting request arrived (a closed-loop client about to send)."""
+        return any(not state.busy and state.last_reply > oldest - self.batch_window_s
+                   for state in self._connections.values())
 
     async def _batch_loop(self, executor: ThreadPoolExecutor) -> None:
         loop = asyncio.get_running_loop()
@@ -557,17 +556,14 @@ class PolicyServer:
                 except asyncio.TimeoutError:
                     pass
             # the window runs from the oldest request's arrival, so under load batches go at once; it
-            # waits only for connections answered within the window that have not sent again (closed-loop
-            # clients about to send), never for connections that are merely open
+            # waits only for connections answered just before that arrival that have not sent again
+            # (closed-loop clients about to send), never for connections that are merely open
             deadline = self._pending[0].received + self.batch_window_s
-            while self._pending_rows() < self.max_batch:
-                now = time.perf_counter()
-                until = min(deadline, self._expected_until(now))
-                if until <= now:
-                    break
+            while (self._pending_rows() < self.max_batch and self._expecting(self._pending[0].received)
+                   and (remaining := deadline - time.perf_counter()) > 0):
                 self._wakeup.clear()
                 try:
-                    await asyncio.wait_for(self._wakeup.wait(), until - now)
+                    await asyncio.wait_for(self._wakeup.wait(), remaining)
                 except asyncio.TimeoutError:
                     break
             batch, rows = [], 0
