@@ -255,7 +255,7 @@ class PolicyServer:
             more is answered ``HTTP 503`` and closed. Lowered, with a warning, to what the file
             descriptor limit (``ulimit -n``) leaves.
         batch_window_ms: how long the oldest queued request may wait for company: only while a
-            connection answered less than this long ago has not sent its next request yet.
+            connection answered less than this long before it arrived has not sent again.
         deterministic: default sampling mode of requests that do not choose (see ``DeployedPolicy``).
         log_every_s: seconds between latency log lines (``logging`` at INFO); ``0`` turns them off.
         drain_timeout_s: on shutdown, how long in-flight requests are waited for.
