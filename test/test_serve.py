@@ -21,8 +21,9 @@ from websockets.sync.client import connect
 from torchrl_cdp import ContractiveDiffusionActor
 from torchrl_cdp.data import ObservationNormStats
 from torchrl_cdp.export import export_policy, load_policy
-from torchrl_cdp.serve import (ERROR_CODES, PROTOCOL, PolicyClient, PolicyClientError, PolicyServer,
-                               PolicyServerError, ServeConfigError, check_bind_address, is_loopback, packb, unpackb)
+from torchrl_cdp.serve import (ERROR_CODES, PROTOCOL, ActionQueue, ObservationHistory, PolicyClient, PolicyClientError,
+                               PolicyServer, PolicyServerError, ServeConfigError, check_bind_address, is_loopback,
+                               packb, unpackb)
 from torchrl_cdp.serve.__main__ import main, parse_args
 from torchrl_cdp.serve.server import TOKEN_ENV
 
@@ -410,3 +411,401 @@ def test_docstring_examples(module):
     result = doctest.testmod(importlib.import_module(f"torchrl_cdp.serve.{module}"),
                              optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
+
+
+# --- issue 12: hostile messages, connection cap, shutdown, batch window ---------------------------------------
+
+def _start_cli(policy_path, *extra, preexec_fn=None):
+    """``python -m torchrl_cdp.serve`` on a free loopback port: (process, port)."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    env.pop(TOKEN_ENV, None)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_cdp.serve", "--policy", str(policy_path), "--port", "0", "--deterministic",
+         "--num-threads", "1", "--log-every", "0", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env, preexec_fn=preexec_fn)
+    line = process.stdout.readline()
+    if not line.startswith("torchrl_cdp.serve: listening on ws://127.0.0.1:"):
+        process.kill()
+        raise AssertionError(f"the server did not start: {line!r} {process.stderr.read()}")
+    return process, int(line.rsplit(":", 1)[1])
+
+
+def _stop_cli(process, sig=signal.SIGTERM) -> str:
+    """Signal the server, wait for it, return its stderr."""
+    try:
+        if process.poll() is None:
+            process.send_signal(sig)
+        process.wait(timeout=30)
+        return process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        process.stdout.close()
+        process.stderr.close()
+
+
+def _peak_rss_mb(pid) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmHWM in /proc/PID/status")
+
+
+def test_hostile_message_of_many_empty_maps_does_not_block_other_clients(policy_path):
+    # 4 MiB (the default limit, not over it) of one msgpack array holding ~4.2 million empty maps: decoding all of
+    # them took 1.7 s of the event loop and 300 MB; the server must refuse it after a bounded amount of work
+    limit = 4 * 2 ** 20
+    count = limit - 5
+    hostile = b"\xdd" + count.to_bytes(4, "big") + b"\x80" * count
+    assert len(hostile) == limit
+    process, port = _start_cli(policy_path)
+    try:
+        latencies, stop = [], threading.Event()
+
+        def concurrent_client():
+            with PolicyClient(LOOPBACK, port, timeout=60) as client:
+                while not stop.is_set() and len(latencies) < 10_000:  # bounded loop
+                    start = time.perf_counter()
+                    client.infer({"observation": np.zeros(OBS)})
+                    latencies.append(time.perf_counter() - start)
+                    time.sleep(0.005)
+
+        thread = threading.Thread(target=concurrent_client)
+        thread.start()
+        _wait_for(lambda: len(latencies) >= 5, timeout=30)
+        peak_before = _peak_rss_mb(process.pid)
+        during_start = len(latencies)
+        with connect(f"ws://{LOOPBACK}:{port}", compression=None, proxy=None, max_size=None) as ws:
+            unpackb(ws.recv(timeout=30))
+            replies = []
+            for _ in range(3):
+                ws.send(hostile)
+                replies.append(unpackb(ws.recv(timeout=60)))
+        time.sleep(0.1)
+        during = latencies[during_start:]
+        stop.set()
+        thread.join(60)
+        peak_after = _peak_rss_mb(process.pid)
+    finally:
+        stop.set()
+        _stop_cli(process)
+    assert len(during) >= 3, during
+    # generous bounds: on main one such message held every other client for about 1.7 s and added 300 MB
+    assert max(during) < 0.75, f"a concurrent request waited {1000 * max(during):.0f} ms"
+    assert peak_after - peak_before < 100, f"peak RSS grew by {peak_after - peak_before:.0f} MB"
+    for reply in replies:
+        assert reply["error"]["code"] == "bad_message" and "objects" in reply["error"]["message"], reply
+
+
+def test_connection_cap_refuses_extra_clients_cleanly(policy):
+    with PolicyServer(policy, port=0, log_every_s=0, max_connections=3) as server:
+        clients = [PolicyClient(LOOPBACK, server.port, timeout=10) for _ in range(3)]
+        start = time.monotonic()
+        with pytest.raises(PolicyClientError, match="HTTP 503.*max_connections=3"):
+            PolicyClient(LOOPBACK, server.port, timeout=10)
+        assert time.monotonic() - start < 5  # refused at once, not left to time out
+        clients.pop().close()
+        _wait_for(lambda: server.stats()["connections_open"] == 2)
+        with PolicyClient(LOOPBACK, server.port, timeout=10) as client:
+            assert client.infer({"observation": np.zeros(OBS)})["action"].shape == (ACT,)
+        stats = server.stats()
+        for client in clients:
+            client.close()
+    assert stats["errors"]["too_many_connections"] >= 1 and stats["max_connections"] == 3
+
+
+def test_file_descriptor_exhaustion_is_refused_cleanly_with_bounded_logs(policy_path):
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and hard < 256:
+        pytest.skip(f"RLIMIT_NOFILE hard limit {hard} < 256")
+
+    def limit_fds():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (256, hard))
+
+    process, port = _start_cli(policy_path, "--log-level", "WARNING", preexec_fn=limit_fds)
+    upgrade = (b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+               b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    flood, refused, failed = [], [], []
+    try:
+        for _ in range(300):  # more websocket connections than the server has file descriptors; stops at a failure
+            sock = socket.socket()
+            sock.settimeout(5)
+            try:
+                sock.connect((LOOPBACK, port))
+                sock.sendall(upgrade)
+                head = sock.recv(4096)
+            except OSError as err:
+                sock.close()
+                failed.append(repr(err))
+                break
+            if head.startswith(b"HTTP/1.1 101"):
+                flood.append(sock)
+            else:
+                refused.append(head)
+                sock.close()
+        start = time.monotonic()
+        try:
+            PolicyClient(LOOPBACK, port, timeout=8).close()
+            outcome = "served"
+        except PolicyClientError as err:
+            outcome = str(err)
+        refusal_s = time.monotonic() - start
+        for sock in flood:
+            sock.close()
+        opened = len(flood)
+        flood.clear()
+        with PolicyClient(LOOPBACK, port, timeout=30) as client:  # back to normal once the flood is gone
+            assert client.infer({"observation": np.zeros(OBS)})["action"].shape == (ACT,)
+            cap = client.metadata["max_connections"]
+    finally:
+        for sock in flood:
+            sock.close()
+        stderr = _stop_cli(process)
+    assert not failed and opened == cap and len(refused) == 300 - cap, (failed, opened, cap, len(refused))
+    assert all(head.startswith(b"HTTP/1.1 503") and b"max_connections" in head for head in refused), refused[:1]
+    assert "HTTP 503" in outcome and refusal_s < 5, (outcome, refusal_s)
+    # on main: about 3000 tracebacks per second ('socket.accept() out of system resource')
+    assert stderr.count("out of system resource") <= 5 and stderr.count("Traceback") == 0, stderr[-3000:]
+    assert len(stderr) < 20_000, len(stderr)
+
+
+def test_accept_errors_are_logged_at_most_once_per_interval(policy, caplog):
+    import asyncio
+    import errno
+
+    server = PolicyServer(policy, port=0, log_every_s=0)
+    loop = asyncio.new_event_loop()
+    try:
+        server._install_exception_handler(loop)
+        with caplog.at_level("WARNING", logger="torchrl_cdp.serve"):
+            for _ in range(1000):
+                loop.call_exception_handler({"message": "socket.accept() out of system resource",
+                                             "exception": OSError(errno.EMFILE, "Too many open files")})
+    finally:
+        loop.close()
+    lines = [r for r in caplog.records if "accept" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].exc_info is None and "file descriptors" in lines[0].getMessage()
+
+
+def test_shutdown_answers_pipelined_requests(policy):
+    server = PolicyServer(SlowPolicy(policy, delay=0.3), port=0, deterministic=True, log_every_s=0).start()
+    obs = [np.full(OBS, i, np.float32) for i in range(4)]
+    try:
+        with connect(f"ws://{LOOPBACK}:{server.port}", compression=None, proxy=None) as ws:
+            unpackb(ws.recv(timeout=10))
+            for i in range(4):  # pipelined: all sent before the first reply
+                ws.send(packb({"observation": obs[i], "request_id": i}))
+            _wait_for(lambda: server.stats()["in_flight"] == 1)
+            time.sleep(0.1)  # the other three frames have reached the server
+            stopper = threading.Thread(target=server.stop)
+            stopper.start()  # what SIGINT / SIGTERM do in the CLI
+            replies = [unpackb(ws.recv(timeout=20)) for _ in range(4)]
+            with pytest.raises(ConnectionClosed) as info:
+                ws.recv(timeout=20)
+            stopper.join(30)
+    finally:
+        server.stop()
+    for i, reply in enumerate(replies):
+        assert reply.get("request_id") == i and "action" in reply, reply
+        np.testing.assert_allclose(reply["action"], _expected(policy, obs[i]), atol=1e-5)
+    assert info.value.rcvd.code == 1001
+
+
+def test_cli_sigterm_answers_pipelined_requests(tmp_path, policy):
+    torch.manual_seed(0)  # a policy slow enough that SIGTERM lands while the first request is computed
+    actor = ContractiveDiffusionActor(ACT, OBS, num_steps=400, denoiser_kwargs=dict(hidden_dim=256))
+    slow = load_policy(export_policy(actor, tmp_path / "slow.safetensors"))
+    process, port = _start_cli(tmp_path / "slow.safetensors", "--max-batch", "32")
+    batch = np.random.default_rng(0).normal(size=(32, OBS)).astype(np.float32)
+    try:
+        with connect(f"ws://{LOOPBACK}:{port}", compression=None, proxy=None) as ws:
+            unpackb(ws.recv(timeout=30))
+            start = time.perf_counter()
+            for i in range(3):
+                ws.send(packb({"observation": batch + i, "request_id": i}))
+            time.sleep(0.05)
+            process.send_signal(signal.SIGTERM)
+            replies = [unpackb(ws.recv(timeout=60)) for _ in range(3)]
+            elapsed = time.perf_counter() - start
+    finally:
+        stderr = _stop_cli(process)
+    assert process.returncode == 0, stderr
+    for i, reply in enumerate(replies):
+        assert reply.get("request_id") == i and "action" in reply, (reply, elapsed)
+        np.testing.assert_allclose(reply["action"], slow.act(batch + i, deterministic=True), atol=1e-4)
+
+
+def test_batch_window_does_not_wait_for_idle_connections(policy):
+    window_ms = 100.0  # large, so that waiting for it is unmistakable in the server's own timing
+    with PolicyServer(policy, port=0, deterministic=True, log_every_s=0, batch_window_ms=window_ms) as server:
+        idle = [PolicyClient(LOOPBACK, server.port) for _ in range(8)]
+        with PolicyClient(LOOPBACK, server.port) as client:
+            queue_ms = [client.infer({"observation": np.full(OBS, i)})["server_timing"]["queue_ms"] for i in range(6)]
+        for connection in idle:
+            connection.close()
+    # on main each request waited the whole window because 8 other connections were open
+    assert float(np.median(queue_ms)) < window_ms / 2, queue_ms
+
+
+# --- issue 12: chunked policies and the client-side action queue -------------------------------------------------
+
+def _numbered_chunks(horizon, action_dim=2):
+    """A fake chunked policy: query q answers chunk[j] = 100 q + j (every action dimension), and counts queries."""
+    calls = []
+
+    def policy(observation):
+        q = len(calls)
+        calls.append(observation)
+        return np.repeat((100.0 * q + np.arange(horizon))[:, None], action_dim, axis=1)
+
+    return policy, calls
+
+
+def test_action_queue_receding_horizon():
+    policy, calls = _numbered_chunks(horizon=5)
+    queue = ActionQueue(policy, action_steps=3)
+    executed = [queue(t)[0] for t in range(8)]
+    assert executed == [0, 1, 2, 100, 101, 102, 200, 201]
+    assert calls == [0, 3, 6] and queue.num_queries == 3 and len(queue.latencies_ms) == 3
+    queue.reset()  # a new episode queries at once
+    assert queue(99)[0] == 300 and calls[-1] == 99
+    one_action = ActionQueue(lambda obs: np.array([obs, -obs], np.float32), action_steps=1)  # an unchunked policy
+    assert [one_action(t).tolist() for t in range(3)] == [[0, 0], [1, -1], [2, -2]]
+    with pytest.raises(ValueError, match="horizon >= action_steps=6"):
+        ActionQueue(_numbered_chunks(horizon=5)[0], action_steps=6)(0)
+    with pytest.raises(ValueError, match="action_steps must be an int >= 1"):
+        ActionQueue(policy, action_steps=0)
+    with pytest.raises(ValueError, match="temporal_ensemble_coef"):
+        ActionQueue(policy, action_steps=1, temporal_ensemble_coef=float("nan"))
+
+
+@pytest.mark.parametrize("coef", [0.0, 0.01, 0.5])
+def test_action_queue_temporal_ensembling(coef):
+    horizon, steps = 4, 10
+    policy, calls = _numbered_chunks(horizon)
+    queue = ActionQueue(policy, action_steps=1, temporal_ensemble_coef=coef)
+    for t in range(steps):
+        got = queue(t)
+        # chunks queried at steps q = max(0, t - horizon + 1) .. t all cover step t; chunk q says 100 q + (t - q)
+        starts = np.arange(max(0, t - horizon + 1), t + 1)
+        weights = np.exp(-coef * np.arange(len(starts)))  # oldest first, ACT's exp(-m i)
+        want = (weights * (100.0 * starts + (t - starts))).sum() / weights.sum()
+        np.testing.assert_allclose(got, [want, want], rtol=1e-6)
+    assert len(calls) == steps
+    # every 2 steps, chunks of 4: two chunks cover most steps
+    policy, calls = _numbered_chunks(horizon)
+    queue = ActionQueue(policy, action_steps=2, temporal_ensemble_coef=coef)
+    got = [float(queue(t)[0]) for t in range(4)]
+    w = np.exp(-coef * np.arange(2))
+    assert got[:2] == [0.0, 1.0] and len(calls) == 2
+    np.testing.assert_allclose(got[2:], [(w[0] * 2 + w[1] * 100) / w.sum(), (w[0] * 3 + w[1] * 101) / w.sum()])
+
+
+def test_observation_history():
+    history = ObservationHistory(3)
+    assert history.reset(np.array([1.0])).tolist() == [[1.0]] * 3
+    history.append([2.0])
+    assert history.append([3.0]).tolist() == [[1.0], [2.0], [3.0]]
+    assert history.append([4.0]).tolist() == [[2.0], [3.0], [4.0]]
+    with pytest.raises(ValueError, match="steps must be an int >= 1"):
+        ObservationHistory(0)
+
+
+@pytest.fixture(scope="module")
+def chunked_policy_path(tmp_path_factory):
+    torch.manual_seed(1)  # observation history 2 x 5, action chunks 6 x 3 (the imitation example's layout)
+    actor = ContractiveDiffusionActor((6, 3), (2, 5), num_steps=4, action_low=-1.0, action_high=1.0,
+                                      denoiser_type="residual_mlp", denoiser_kwargs=dict(hidden_dim=32))
+    path = tmp_path_factory.mktemp("chunked") / "chunked.safetensors"
+    return export_policy(actor, path, action_scale=(-3.0, 3.0))
+
+
+def test_chunked_policy_reply_carries_the_chunk_and_the_queue_runs_it(chunked_policy_path):
+    policy = load_policy(chunked_policy_path)
+    rng = np.random.default_rng(4)
+    observations = [rng.normal(size=5).astype(np.float32) for _ in range(7)]
+    with PolicyServer(policy, port=0, deterministic=True, log_every_s=0) as server:
+        with PolicyClient(LOOPBACK, server.port) as client:
+            assert client.metadata["action"]["shape"] == [6, 3] and client.metadata["action"]["chunk_horizon"] == 6
+            assert client.metadata["observation"]["shape"] == [2, 5]
+            history = ObservationHistory(2)
+            window = history.reset(observations[0])
+            reply = client.infer({"observation": window})
+            assert reply["action"].shape == (6, 3)  # the whole chunk, raw units
+            np.testing.assert_allclose(reply["action"], _expected(policy, window), atol=1e-5)
+            queue = ActionQueue(client, action_steps=4)
+            history.reset(observations[0])
+            windows, executed = [], []
+            for t, obs in enumerate(observations):
+                window = history.append(obs) if t else history.get()
+                windows.append(window)
+                executed.append(queue(window))
+    assert queue.num_queries == 2 and queue.last_reply["action"].shape == (6, 3)
+    want = np.concatenate([_expected(policy, windows[0])[:4], _expected(policy, windows[4])[:3]])
+    np.testing.assert_allclose(np.stack(executed), want, atol=1e-5)
+
+
+class NamedObservationPolicy:
+    """A stand-in for an image policy: reads {"state": [2, 3] float32, "cam": [2, 4, 4, 3] uint8} and answers a
+    chunk [5, 2] computed from both (so that a mixed-up key or row shows)."""
+
+    observation_spec = {"state": ((2, 3), "float32"), "cam": ((2, 4, 4, 3), "uint8")}
+    observation_shape = {"state": (2, 3), "cam": (2, 4, 4, 3)}
+    action_shape = (5, 2)
+
+    def act(self, observation, *, deterministic=None, num_samples=None):
+        state, cam = observation["state"], observation["cam"]
+        assert state.dtype == np.float32 and cam.dtype == np.uint8
+        base = state.reshape(len(state), -1).sum(1) + cam.reshape(len(cam), -1).astype(np.float32).mean(1)
+        return (base[:, None, None] + np.arange(5)[None, :, None] * np.array([1.0, -1.0])).astype(np.float32)
+
+
+def test_named_observations_of_an_image_policy():
+    policy = NamedObservationPolicy()
+    rng = np.random.default_rng(5)
+
+    def observation(batch=()):
+        return {"state": rng.normal(size=(*batch, 2, 3)).astype(np.float32),
+                "cam": rng.integers(0, 256, size=(*batch, 2, 4, 4, 3), dtype=np.uint8)}
+
+    def want(obs):
+        return policy.act({k: v if v.ndim > len(policy.observation_shape[k]) else v[None] for k, v in obs.items()})
+
+    with PolicyServer(policy, port=0, log_every_s=0, max_batch=8) as server:
+        with PolicyClient(LOOPBACK, server.port) as client:
+            assert client.metadata["observation"] == {"keys": {"state": {"shape": [2, 3], "dtype": "float32"},
+                                                               "cam": {"shape": [2, 4, 4, 3], "dtype": "uint8"}}}
+            assert client.metadata["action"]["chunk_horizon"] == 5
+            one = observation()
+            np.testing.assert_allclose(client.infer({"observation": one})["action"], want(one)[0], rtol=1e-6)
+            batch = observation((3,))
+            np.testing.assert_allclose(client.infer({"observation": batch})["action"], want(batch), rtol=1e-6)
+            queue = ActionQueue(client, action_steps=2)
+            assert queue(one).shape == (2,) and queue.num_queries == 1
+            for bad, code in [({"state": one["state"]}, "bad_request"),  # a camera missing
+                              ({**one, "extra": one["state"]}, "bad_request"),
+                              ({**one, "cam": one["cam"].astype(np.float32)}, "bad_dtype"),  # images are uint8
+                              ({**one, "state": batch["state"]}, "bad_shape"),  # batched state, unbatched image
+                              ({**one, "state": np.full((2, 3), np.nan, np.float32)}, "non_finite")]:
+                with pytest.raises(PolicyServerError) as info:
+                    client.infer({"observation": bad})
+                assert info.value.code == code, (bad.keys(), info.value)
+            with pytest.raises(PolicyServerError, match="named observations"):
+                client.infer({"observation": one["state"]})
+
+
+def test_serving_guide_examples_run(tmp_path, monkeypatch):
+    """The python blocks of docs/serving.md that need no robot (export, and the in-process server) run as written."""
+    import re
+
+    blocks = re.findall(r"```python\n(.*?)```", (REPO / "docs" / "serving.md").read_text(), flags=re.S)
+    runnable = [block for block in blocks if "env_reset" not in block]  # the robot loop needs a robot
+    assert len(runnable) == 2
+    monkeypatch.chdir(tmp_path)
+    namespace = {}
+    for block in runnable:
+        exec(compile(block, "docs/serving.md", "exec"), namespace)  # noqa: S102 - the repository's own docs
+    assert namespace["queue"].num_queries == 2
