@@ -20,7 +20,7 @@ from websockets.sync.client import connect
 
 from torchrl_cdp import ContractiveDiffusionActor
 from torchrl_cdp.data import ObservationNormStats
-from torchrl_cdp.export import export_policy, load_policy
+from torchrl_cdp.export import POLICY_FORMAT_VERSION, export_policy, load_policy
 from torchrl_cdp.serve import (ERROR_CODES, PROTOCOL, ActionQueue, ObservationHistory, PolicyClient, PolicyClientError,
                                PolicyServer, PolicyServerError, ServeConfigError, check_bind_address, is_loopback,
                                packb, unpackb)
@@ -101,7 +101,7 @@ def test_handshake(server, policy):
     assert meta["observation"] == {"shape": [OBS], "dtype": "float32"}
     assert meta["action"]["shape"] == [ACT] and meta["action"]["dtype"] == "float32"
     np.testing.assert_allclose(meta["action"]["low"], -2.0)
-    assert meta["max_batch"] == 8 and meta["num_steps"] == 5 and meta["policy_format_version"] == 1
+    assert meta["max_batch"] == 8 and meta["num_steps"] == 5 and meta["policy_format_version"] == POLICY_FORMAT_VERSION
     assert meta["policy_metadata"] == {"task": "test"} and meta["auth"] is False
 
 
