@@ -113,10 +113,11 @@ def make_policy(config: str, folder: Path, num_steps: int) -> Path:
     if config == "lowdim":
         actor = ContractiveDiffusionActor(6, 17, num_steps=num_steps, action_low=-1.0, action_high=1.0)
     else:
-        from torchrl_cdp.nn import ObservationEncoder
+        from torchrl_cdp.modules.policy_config import ObservationEncoderConfig, build_encoder
 
-        encoder = ObservationEncoder(9, ("agentview_image", "robot0_eye_in_hand_image"), obs_steps=2, image_size=84,
-                                     crop_size=76, width=0.25, image_features=64)
+        encoder = build_encoder(ObservationEncoderConfig(9, ["agentview_image", "robot0_eye_in_hand_image"], obs_steps=2,
+                                                         image_size=[84, 84], crop_size=[76, 76], width=0.25,
+                                                         image_features=64))
         actor = ContractiveDiffusionActor((16, 7), None, observation_encoder=encoder, num_steps=num_steps,
                                           action_low=-1.0, action_high=1.0, denoiser_type="dit",
                                           denoiser_kwargs={"d_model": 64, "num_layers": 2, "num_heads": 4})
