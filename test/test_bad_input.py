@@ -714,7 +714,7 @@ def test_minari_key(minari_root, case):
     root, ids = minari_root
     if case == "dataset id":
         with pytest.raises(FileNotFoundError, match=r"Minari dataset 'D4RL/pointmaze/umaze-v9' not found .*"
-                                                    r"minari download .*torchrl_cdp.data.generate pointmaze"):
+                                                    r"minari download .*torchrl_cdp.experts.generate pointmaze"):
             load_minari_replay_buffer("D4RL/pointmaze/umaze-v9", root=root)
     else:
         with pytest.raises(KeyError, match=r"observation key \('pos',\) not found; available at that level: "
@@ -1525,7 +1525,7 @@ def test_robosuite_empty(kwargs, match):
 # === the PointMaze generator CLI ==================================================================
 
 def _generate(argv, capsys):
-    from torchrl_cdp.data.generate import main
+    from torchrl_cdp.experts.generate import main
     with pytest.raises(SystemExit) as info:
         main(argv)
     return info.value.code, capsys.readouterr().err
@@ -1555,7 +1555,7 @@ def test_generate_range(option, message, tmp_path, capsys):
 
 
 def test_generate_empty(tmp_path, capsys):
-    from torchrl_cdp.data.generate import main
+    from torchrl_cdp.experts.generate import main
     with pytest.raises(SystemExit, match="--steps must be >= 1, got 0"):
         main(["pointmaze", "--maze", "umaze", "--steps", "0", "--root", str(tmp_path)])
     assert not any(tmp_path.iterdir())

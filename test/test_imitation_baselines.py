@@ -73,7 +73,7 @@ def compose_config(overrides, *, hydra_config=False):
 @pytest.fixture(scope="session")
 def robomimic_root(tmp_path_factory):
     """A folder holding the scripted Lift dataset of ``NUM_DEMOS`` demos, generated once per session."""
-    from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset
+    from torchrl_cdp.experts import ensure_robomimic_dataset
 
     root = Path(os.environ.get("TORCHRL_CDP_TEST_ROBOMIMIC_PATH") or tmp_path_factory.mktemp("robomimic"))
     ensure_robomimic_dataset("lift", NUM_DEMOS, root=root, progress=False)

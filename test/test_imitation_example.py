@@ -51,7 +51,7 @@ SMOKE = load_module(ROOT / "sota-check" / "smoke.py", "sota_smoke")  # the metri
 @pytest.fixture(scope="session")
 def robomimic_root(tmp_path_factory):
     """A folder holding the scripted Lift dataset of ``NUM_DEMOS`` demos, generated once per session."""
-    from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset
+    from torchrl_cdp.experts import ensure_robomimic_dataset
 
     root = Path(os.environ.get("TORCHRL_CDP_TEST_ROBOMIMIC_PATH") or tmp_path_factory.mktemp("robomimic"))
     ensure_robomimic_dataset("lift", NUM_DEMOS, root=root, progress=False)
@@ -84,7 +84,7 @@ def run_in_process(overrides, run_dir, root):
 
 
 def lowdim_file(root: Path) -> Path:
-    from torchrl_cdp.data.scripted_demos import robomimic_dataset_path
+    from torchrl_cdp.experts import robomimic_dataset_path
 
     return robomimic_dataset_path("lift", NUM_DEMOS, root=root)
 

@@ -73,8 +73,7 @@ from torchrl_cdp.data import (  # noqa: E402
     load_robomimic,
     make_robomimic_replay_buffer,
 )
-from torchrl_cdp.data.scripted_demos import ROBOMIMIC_TASKS as SCRIPTED_TASKS  # noqa: E402
-from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset, robomimic_datasets_root  # noqa: E402
+from torchrl_cdp.experts import SCRIPTED_TASKS, ensure_robomimic_dataset, robomimic_datasets_root  # noqa: E402
 from torchrl_cdp.modules.gmm import make_gmm_actor  # noqa: E402
 from torchrl_cdp.envs.robosuite import (  # noqa: E402
     ROBOMIMIC_TASKS,

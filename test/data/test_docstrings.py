@@ -7,7 +7,7 @@ import tempfile
 
 import pytest
 
-MODULES = ["d4rl", "generate", "minari", "paths", "pointmaze", "replay_buffer", "transforms"]
+MODULES = ["d4rl", "minari", "paths", "pointmaze", "replay_buffer", "transforms"]
 
 
 @pytest.mark.parametrize("name", MODULES)

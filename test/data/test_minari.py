@@ -136,7 +136,7 @@ def test_missing_dataset_says_how_to_get_it(tmp_path):
         load_minari_replay_buffer("D4RL/pointmaze/umaze-v2", root=tmp_path)
     message = str(info.value)
     assert "minari download D4RL/pointmaze/umaze-v2" in message
-    assert "minari[hf]" in message and "torchrl_cdp.data.generate" in message
+    assert "minari[hf]" in message and "torchrl_cdp.experts.generate" in message
 
 
 def test_replay_buffer_options(pointmaze_dataset):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from torchrl_cdp.data import ensure_pointmaze_dataset, make_pointmaze_env, pointmaze_dataset_id
-from torchrl_cdp.data.generate import main as generate_main
+from torchrl_cdp.experts.generate import main as generate_main
 from torchrl_cdp.data.pointmaze import PointMazeExpert, collect_episodes, maze_distances, pd_action
 
 

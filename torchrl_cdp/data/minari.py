@@ -131,7 +131,7 @@ def _missing_dataset_message(dataset_id: str, path: os.PathLike) -> str:
         f"(needs network and huggingface_hub: `pip install \"minari[hf]\"`, then "
         f"`minari download {dataset_id}`; set MINARI_DATASETS_PATH or pass root= to choose "
         "the folder), or, for PointMaze, generate an equivalent dataset offline: "
-        "`python -m torchrl_cdp.data.generate pointmaze --maze medium --steps 1000000 "
+        "`python -m torchrl_cdp.experts.generate pointmaze --maze medium --steps 1000000 "
         "[--root DIR]` (see torchrl_cdp.data.pointmaze)."
     )
     return message

@@ -4,9 +4,9 @@ from .denoisers import (
     SEQUENCE_DENOISERS,
     DQLMLPDenoiser,
     ResidualMLPDenoiser,
-    SinusoidalTimeEmbedding,
     make_denoiser,
 )
+from .layers import SinusoidalTimeEmbedding
 from .dit import DIT_PRESETS, DiT1dDenoiser, DiTBlock
 from .unet1d import UNET_PRESETS, ConditionalResidualBlock1d, ConditionalUnet1d, Conv1dBlock
 from .encoders import (

@@ -27,7 +27,7 @@ import math
 import torch
 from torch import nn
 
-from .denoisers import SinusoidalTimeEmbedding, _check_inputs
+from .layers import SinusoidalTimeEmbedding, _check_inputs
 
 __all__ = ["DiT1dDenoiser", "DiTBlock", "DIT_PRESETS"]
 

@@ -50,7 +50,7 @@ import torch
 from torch import nn
 
 from .activations import Mish
-from .denoisers import SinusoidalTimeEmbedding, _check_inputs
+from .layers import SinusoidalTimeEmbedding, _check_inputs
 
 __all__ = ["ConditionalUnet1d", "ConditionalResidualBlock1d", "Conv1dBlock", "UNET_PRESETS"]
 

@@ -1,23 +1,4 @@
-"""Scripted robosuite demonstrations written as genuine Robomimic HDF5 files.
-
-Robomimic's human datasets need a download; this module makes local stand-ins with scripted
-experts on the same robosuite tasks (Panda, OSC_POSE through the BASIC composite controller,
-20 Hz), written in Robomimic's layout so the same reader serves both::
-
-    data                       attrs: total (samples), env_args (JSON), torchrl_cdp_generation (JSON)
-    data/demo_<i>              attrs: num_samples, model_file (MJCF xml), ep_info (JSON: the expert's choices)
-    data/demo_<i>/obs/<key>    [T, ...] robomimic naming: object, robot0_eef_pos, ..., <camera>_image (uint8)
-    data/demo_<i>/next_obs/<key>
-    data/demo_<i>/actions      [T, 7] float64 in [-1, 1]
-    data/demo_<i>/rewards      [T] float64, sparse task reward r(s')
-    data/demo_<i>/dones        [T] int64, 1 at success states and at the last step (robomimic done_mode 2)
-    data/demo_<i>/states       [T, D] float64, ``env.sim.get_state().flatten()`` before each action
-    mask/train, mask/valid     byte-string demo names, a seeded 90/10 split
-
-Observation keys follow robomimic's ``EnvRobosuite.get_observation``: ``object`` is robosuite's
-``object-state``, then every ``robot0_*`` key except ``robot0_proprio-state``, and the camera
-images ``agentview_image`` / ``robot0_eye_in_hand_image`` when images are on, stored as robosuite
-renders them (upside down; the contract of this package keeps that orientation).
+"""Scripted experts for robosuite's Lift, PickPlaceCan and Square: per-demo plans and a phase machine.
 
 The experts are phase machines on privileged state (object pose from the observation, the
 end-effector pose from the simulator): approach above the object, descend, close, lift; for
@@ -46,73 +27,38 @@ demo draws (recorded in its ``ep_info``):
 * a speed scale, hover / lift / release heights, Gaussian action noise on the arm dimensions,
   and sometimes a pause of a few steps at a random phase.
 
-Only demos that reach the task's own success check and hold it for ``SUCCESS_HOLD_STEPS`` steps
-(the hold robosuite's human-demo collection uses) are kept; :func:`generate_robomimic_dataset`
-records the expert's success rate in the file. As in robomimic's pipeline, episodes are rolled out
-without cameras and the observations are then extracted from the recorded states
-(:func:`observations_from_states`), so ``obs[t]`` is exactly the observation of ``states[t]``
-(robosuite's object-to-eef poses of PickPlaceCan and Square lag one step, as in a rollout).
-
-Offscreen rendering (``images=True``) needs an OpenGL backend for MuJoCo: EGL (Debian
-``libegl1 libgl1-mesa-dri``, ``MUJOCO_GL=egl``, robosuite's default on Linux) or OSMesa
-(``libosmesa6``, ``MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa``); both render on the CPU with
-Mesa's llvmpipe. :func:`check_offscreen_rendering` raises a clear error when neither works.
+A demo counts only if it reaches the task's own success check and holds it for
+``SUCCESS_HOLD_STEPS`` steps (the hold robosuite's human-demo collection uses).
 """
 from __future__ import annotations
 
-import copy
-import json
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from torchrl_cdp.envs.robosuite import ROBOMIMIC_TASKS
+
 __all__ = [
-    "CAMERA_NAMES",
-    "ROBOMIMIC_TASKS",
+    "APPROACH_MODES",
+    "CARRY_MODES",
+    "GRASP_YAWS",
+    "SCRIPTED_TASKS",
     "SUCCESS_HOLD_STEPS",
-    "TASK_HORIZONS",
     "ExpertPlan",
-    "RobomimicWriter",
     "ScriptedExpert",
-    "check_offscreen_rendering",
     "collect_scripted_demo",
-    "ensure_robomimic_dataset",
-    "generate_robomimic_dataset",
-    "load_model_file",
-    "make_robosuite_env",
-    "observations_from_states",
-    "robomimic_datasets_root",
-    "robomimic_dataset_path",
-    "robomimic_env_args",
-    "robomimic_observation",
     "sample_expert_plan",
-    "write_robomimic_hdf5",
 ]
 
-# task name -> robosuite env name (the robomimic task names)
-ROBOMIMIC_TASKS: dict[str, str] = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
-# the paper's episode limits (METHOD.md section 5); also robosuite's ``horizon``
-TASK_HORIZONS: dict[str, int] = {"lift": 400, "can": 400, "square": 500}
-CAMERA_NAMES: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+# the Robomimic tasks with a scripted expert: task name -> robosuite env name
+SCRIPTED_TASKS: dict[str, str] = {task: ROBOMIMIC_TASKS[task].env_name for task in ("lift", "can", "square")}
 # robosuite's collect_human_demonstrations ends a demo after 10 steps of success
 SUCCESS_HOLD_STEPS = 10
 APPROACH_MODES: tuple[str, ...] = ("direct", "left", "right", "high")
 GRASP_YAWS: tuple[str, ...] = ("near", "far")
 CARRY_MODES: tuple[str, ...] = ("direct", "arc")
-ROBOSUITE_ENV_TYPE = 1  # robomimic EnvType.ROBOSUITE_TYPE
-# tasks whose files take the first observation after priming robosuite's observation cache (see
-# observations_from_states); PickPlaceCan would need it too, but its version-0 files were written
-# without it and a changed first frame would break their reproducibility
-_PRIMED_TASKS = frozenset({"square"})
-GENERATION_ATTR = "torchrl_cdp_generation"
-DATASET_VERSION = 0
-ROOT_ENV_VAR = "TORCHRL_CDP_ROBOMIMIC_PATH"
-VALID_FRACTION = 0.1
 # OSC_POSE output limits of the BASIC config: an action of 1 asks for 5 cm / 0.5 rad
 _MAX_DPOS, _MAX_DROT = 0.05, 0.5
 # command = gain * error / 5 cm: OSC moves only part of the way in one 50 ms step (kp 150), and
@@ -130,127 +76,12 @@ _GRASP_ROT_TOLERANCE = 0.1
 _WRIST_MARGIN = 0.4
 _MAX_GRASP_TURN = 3.0
 _NUT_CLEARANCE = 0.04
-_INSTALL_HINT = (
-    "install the Debian packages libegl1 libgl1-mesa-dri and set MUJOCO_GL=egl, or install "
-    "libosmesa6 and set MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa (before importing robosuite)"
-)
 
 
 def _check_task(task: str) -> str:
-    if task not in ROBOMIMIC_TASKS:
-        raise ValueError(f"task must be one of {sorted(ROBOMIMIC_TASKS)}, got {task!r}")
+    if task not in SCRIPTED_TASKS:
+        raise ValueError(f"task must be one of {sorted(SCRIPTED_TASKS)}, got {task!r}")
     return task
-
-
-def _check_image_size(image_size: int) -> int:
-    if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 8:
-        raise ValueError(f"image_size must be an int >= 8, got {image_size!r}")
-    return int(image_size)
-
-
-# ----------------------------------------------------------------------------- environment
-
-
-def robomimic_env_args(task: str, *, images: bool = False, image_size: int = 84) -> dict[str, Any]:
-    """Robomimic ``env_args`` for ``task``: env name, type 1 (robosuite), make kwargs, version.
-
-    ``env_kwargs`` holds every keyword passed to ``robosuite.make`` besides the env name
-    (the package contract), so ``robosuite.make(env_name, **env_kwargs)`` rebuilds the env.
-
-    Examples:
-        >>> args = robomimic_env_args("lift")
-        >>> args["env_name"], args["type"], args["env_kwargs"]["horizon"]
-        ('Lift', 1, 400)
-        >>> args["env_kwargs"]["controller_configs"]["body_parts"]["right"]["type"]
-        'OSC_POSE'
-    """
-    from torchrl_cdp.envs.robosuite import robomimic_env_args as env_args_of
-
-    _check_task(task)
-    image_size = _check_image_size(image_size)
-    # the env wrapper's builder: a dataset and the env that evaluates it share one definition
-    return env_args_of(task, images=bool(images), camera_size=image_size, horizon=TASK_HORIZONS[task])
-
-
-def check_offscreen_rendering() -> None:
-    """Raise ``RuntimeError`` naming what to install when robosuite cannot render offscreen.
-
-    The probe is :func:`torchrl_cdp.envs.robosuite.offscreen_rendering_problem` (a test render
-    through robosuite's own offscreen context, in a subprocess so that a broken GL library cannot
-    abort this process; cached).
-
-    Examples:
-        >>> try:
-        ...     check_offscreen_rendering()
-        ... except RuntimeError as error:
-        ...     assert "MUJOCO_GL" in str(error)
-    """
-    from torchrl_cdp.envs import robosuite as robosuite_env
-
-    problem = robosuite_env.offscreen_rendering_problem()
-    if problem is not None:
-        raise RuntimeError(f"offscreen rendering is unavailable ({problem}); images need an OpenGL backend: "
-                           f"{_INSTALL_HINT}")
-
-
-def make_robosuite_env(env_args: Mapping[str, Any] | str, *, seed: int | None = None):
-    """Build the robosuite env described by robomimic ``env_args`` (a dict or its JSON string).
-
-    ``seed`` goes to ``robosuite.make`` (it seeds the generator behind object sizes, placements
-    and the robot's initial joint noise) but is not part of ``env_args``, as in robomimic files.
-
-    Examples:
-        >>> env = make_robosuite_env(robomimic_env_args("lift"), seed=0)
-        >>> env.action_dim, sorted(robomimic_observation(env.reset()))[:2]
-        (7, ['object', 'robot0_eef_pos'])
-    """
-    from torchrl_cdp.envs.robosuite import _import_robosuite
-
-    robosuite = _import_robosuite()  # also drops robosuite's per-reset controller warning
-
-    if isinstance(env_args, str):
-        env_args = json.loads(env_args)
-    missing = {"env_name", "env_kwargs"} - set(env_args)
-    if missing:
-        raise ValueError(f"env_args lacks {sorted(missing)}; expected robomimic env metadata with env_name, env_kwargs")
-    if env_args.get("type", ROBOSUITE_ENV_TYPE) != ROBOSUITE_ENV_TYPE:
-        raise ValueError(f"env_args type must be {ROBOSUITE_ENV_TYPE} (robosuite), got {env_args['type']!r}")
-    kwargs = copy.deepcopy(dict(env_args["env_kwargs"]))
-    if kwargs.get("has_offscreen_renderer") or kwargs.get("use_camera_obs"):
-        check_offscreen_rendering()
-    if seed is not None:
-        kwargs["seed"] = int(seed)
-    return robosuite.make(env_args["env_name"], **kwargs)
-
-
-def _seed_env(env: Any, seed: int | Sequence[int]) -> None:
-    # the placement samplers and the robots share env.rng: reseed that one object in place
-    env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
-
-
-def robomimic_observation(raw: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """Robosuite observation dict -> robomimic keys (as ``EnvRobosuite.get_observation``).
-
-    ``object-state`` becomes ``object``; every ``robot0_*`` key but ``robot0_proprio-state`` and
-    every ``*_image`` key are kept, copied; per-object keys (``cube_pos``, ...) are dropped.
-
-    Examples:
-        >>> raw = {"object-state": np.zeros(3), "cube_pos": np.zeros(3), "robot0_eef_pos": np.ones(3),
-        ...        "robot0_proprio-state": np.zeros(9), "agentview_image": np.zeros((4, 4, 3), np.uint8)}
-        >>> sorted(robomimic_observation(raw))
-        ['agentview_image', 'object', 'robot0_eef_pos']
-    """
-    if "object-state" not in raw:
-        raise KeyError(f"robosuite observation lacks 'object-state' (keys: {sorted(raw)}); use_object_obs must be on")
-    obs = {"object": np.array(raw["object-state"])}
-    for key, value in raw.items():
-        robot_key = key.startswith("robot0_") and not key.endswith("proprio-state")
-        if robot_key or key.endswith("_image"):
-            obs[key] = np.array(value)
-    return obs
-
-
-# ----------------------------------------------------------------------------- experts
 
 
 @dataclass(frozen=True)
@@ -753,10 +584,12 @@ def collect_scripted_demo(
     flattened sim states: before each action, then the final one), ``actions`` ``[T, 7]``,
     ``rewards`` ``[T]`` (the sparse reward of the state reached), ``dones`` ``[T]`` (robomimic
     done_mode 2: success or last step), ``model_file`` and ``ep_info`` (the plan). Observations
-    are not kept: :func:`observations_from_states` extracts them from the states, as robomimic's
-    ``dataset_states_to_obs`` does.
+    are not kept: :func:`~torchrl_cdp.experts.replay.observations_from_states` extracts them
+    from the states, as robomimic's ``dataset_states_to_obs`` does.
 
     Examples:
+        >>> from torchrl_cdp.envs.robosuite import robomimic_env_args
+        >>> from torchrl_cdp.experts.replay import make_robosuite_env
         >>> env = make_robosuite_env(robomimic_env_args("lift"), seed=0)
         >>> _ = env.reset()
         >>> rng = np.random.default_rng(0)
@@ -764,7 +597,7 @@ def collect_scripted_demo(
         >>> demo["actions"].shape[1], len(demo["states"]) - len(demo["actions"]), int(demo["dones"][-1])
         (7, 1, 1)
     """
-    horizon = TASK_HORIZONS[_check_task(task)] if horizon is None else int(horizon)
+    horizon = ROBOMIMIC_TASKS[_check_task(task)].max_episode_steps if horizon is None else int(horizon)
     # robosuite leaves PickPlaceCan's Can_to_robot0_eef_* at zero in the observation reset returns
     raw = env._get_observations(force_update=True)
     expert = ScriptedExpert(task, env, plan, rng)
@@ -789,410 +622,3 @@ def collect_scripted_demo(
         "model_file": env.sim.model.get_xml(),
         "ep_info": {**asdict(plan), "task": task, **expert.choices},
     }
-
-
-def load_model_file(env: Any, model_file: str) -> None:
-    """Load a demo's MJCF ``model_file`` into ``env`` unless it already runs that model.
-
-    The same step as robomimic's ``EnvRobosuite.reset_to({"model": ...})``.
-    """
-    if env.sim.model.get_xml() != model_file:
-        env.reset_from_xml_string(env.edit_model_xml(model_file))
-        env.sim.reset()
-
-
-def observations_from_states(
-    env: Any, model_file: str, states: np.ndarray, *, prime_cache: bool = False
-) -> dict[str, np.ndarray]:
-    """Robomimic observations of each flattened sim state, ``[len(states), ...]`` per key.
-
-    Loads ``model_file``, then for each state ``sim.set_state_from_flattened``, ``sim.forward``
-    and robosuite's observables with ``force_update=True`` (robomimic's ``dataset_states_to_obs``).
-    ``env`` decides the keys: with camera observations on, the images are rendered here. Every key
-    is a function of the state except ``robot0_joint_acc``, computed with zero actuator commands
-    (as in a fresh env; robomimic's extraction has the same limitation).
-
-    robosuite 1.5 computes PickPlaceCan's and Square's object-to-eef poses (``object`` entries
-    0-6) before the object's own pose, from the object pose cached by the previous update: in a
-    rollout they lag one control step, and so do they here from the second state on. For the
-    first state the cache holds whatever the env saw last; ``prime_cache=True`` updates the
-    observables twice there, so that the first observation is that state's own, as
-    :class:`~torchrl_cdp.envs.robosuite.RobosuiteEnv` returns it after a reset (Square files
-    are written with it; Lift computes the cube's pose first).
-
-    Examples:
-        >>> env = make_robosuite_env(robomimic_env_args("lift"), seed=0)
-        >>> _ = env.reset()
-        >>> obs = observations_from_states(env, env.sim.model.get_xml(), env.sim.get_state().flatten()[None])
-        >>> obs["object"].shape, obs["robot0_eef_pos"].dtype
-        ((1, 10), dtype('float64'))
-    """
-    load_model_file(env, model_file)
-    # a flattened state holds time, qpos and qvel only: clear the last step's actuator commands so
-    # that qacc (robot0_joint_acc) is that of a freshly built env, whichever env extracts
-    env.sim.data.ctrl[:] = 0.0
-    env.sim.data.qfrc_applied[:] = 0.0
-    env.sim.data.xfrc_applied[:] = 0.0
-    frames = []
-    for index, state in enumerate(np.asarray(states)):
-        env.sim.set_state_from_flattened(state)
-        env.sim.forward()
-        if prime_cache and index == 0:
-            env._get_observations(force_update=True)
-        frames.append(robomimic_observation(env._get_observations(force_update=True)))
-    return {key: np.stack([frame[key] for frame in frames]) for key in frames[0]}
-
-
-# ----------------------------------------------------------------------------- writing
-
-
-class RobomimicWriter:
-    """Write demos one at a time into a robomimic HDF5 file, atomically.
-
-    Demos go to a temporary file next to ``path``; :meth:`close` writes the ``data`` attributes
-    (``total``, ``env_args`` as JSON, ``attrs`` JSON-encoded) and the ``mask/train`` /
-    ``mask/valid`` split (``round(valid_fraction * n)`` demos, at least one when ``n >= 2``, drawn
-    with ``seed``), then renames the file to ``path``; leaving the ``with`` block on an error
-    deletes it. Images (uint8 ``[T, H, W, 3]``) are gzip compressed one frame per chunk.
-
-    Examples:
-        >>> import h5py, tempfile
-        >>> demo = {"obs": {"object": np.zeros((3, 10))}, "next_obs": {"object": np.ones((3, 10))},
-        ...         "actions": np.zeros((3, 7)), "rewards": np.zeros(3), "dones": np.array([0, 0, 1]),
-        ...         "states": np.zeros((3, 32)), "model_file": "<mujoco/>", "ep_info": {}}
-        >>> path = tempfile.mkdtemp() + "/demo.hdf5"
-        >>> with RobomimicWriter(path, {"env_name": "Lift"}) as writer:
-        ...     names = [writer.add_demo(demo), writer.add_demo(demo)]
-        >>> with h5py.File(path) as f:
-        ...     int(f["data"].attrs["total"]), sorted(f["data/demo_1"]), [m.decode() for m in f["mask/valid"][()]]
-        (6, ['actions', 'dones', 'next_obs', 'obs', 'rewards', 'states'], ['demo_0'])
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        env_args: Mapping[str, Any],
-        *,
-        seed: int = 0,
-        valid_fraction: float = VALID_FRACTION,
-        attrs: Mapping[str, Any] | None = None,
-    ) -> None:
-        import h5py
-
-        if not 0.0 <= valid_fraction < 1.0:
-            raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")
-        self.path = Path(path)
-        self.env_args = dict(env_args)
-        self.attrs = dict(attrs or {})
-        self.seed, self.valid_fraction = seed, valid_fraction
-        self.num_demos = self.total = 0
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp_name = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
-        self._file = h5py.File(self._tmp_name, "w")
-        self._data = self._file.create_group("data")
-
-    def add_demo(self, demo: Mapping[str, Any]) -> str:
-        """Write one demo (``obs``, ``next_obs``, ``actions``, ``rewards``, ``dones``, ``states``,
-        ``model_file``, optional ``ep_info``) as ``demo_<i>``; returns its name."""
-        name = f"demo_{self.num_demos}"
-        num_samples = int(len(demo["actions"]))
-        group = self._data.create_group(name)
-        for field in ("actions", "rewards", "dones", "states"):
-            value = np.asarray(demo[field])
-            if len(value) != num_samples:
-                raise ValueError(f"{name} {field} has {len(value)} steps, expected {num_samples} (actions)")
-            group.create_dataset(field, data=value)
-        for obs_group in ("obs", "next_obs"):
-            for key, value in demo[obs_group].items():
-                value = np.asarray(value)
-                if len(value) != num_samples:
-                    raise ValueError(f"{name} {obs_group}/{key} has {len(value)} steps, expected {num_samples} (actions)")
-                image = value.dtype == np.uint8 and value.ndim == 4
-                group.create_dataset(
-                    f"{obs_group}/{key}",
-                    data=value,
-                    chunks=(1, *value.shape[1:]) if image else None,
-                    compression="gzip" if image else None,
-                    compression_opts=4 if image else None,
-                )
-        group.attrs["num_samples"] = num_samples
-        group.attrs["model_file"] = demo["model_file"]
-        group.attrs["ep_info"] = json.dumps(demo.get("ep_info", {}))
-        self.num_demos += 1
-        self.total += num_samples
-        return name
-
-    def close(self) -> Path:
-        """Write the attributes and masks, and move the file to ``path``."""
-        if self.num_demos == 0:
-            raise ValueError(f"no demos were added to {self.path}")
-        names = [f"demo_{i}" for i in range(self.num_demos)]
-        num_valid = 0
-        if self.num_demos >= 2 and self.valid_fraction > 0:
-            num_valid = min(max(1, round(self.valid_fraction * self.num_demos)), self.num_demos - 1)
-        order = np.random.default_rng(self.seed).permutation(self.num_demos)
-        valid = sorted(int(i) for i in order[:num_valid])
-        train = sorted(int(i) for i in order[num_valid:])
-        self._data.attrs["total"] = self.total
-        self._data.attrs["env_args"] = json.dumps(self.env_args, indent=4)
-        for key, value in self.attrs.items():
-            self._data.attrs[key] = json.dumps(value)
-        self._file.create_dataset("mask/train", data=np.array([names[i] for i in train], dtype="S"))
-        self._file.create_dataset("mask/valid", data=np.array([names[i] for i in valid], dtype="S"))
-        self._file.close()
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(self._tmp_name, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from other users
-        os.replace(self._tmp_name, self.path)
-        return self.path
-
-    def abort(self) -> None:
-        """Close and delete the temporary file."""
-        self._file.close()
-        if os.path.exists(self._tmp_name):
-            os.remove(self._tmp_name)
-
-    def __enter__(self) -> "RobomimicWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-
-
-def write_robomimic_hdf5(
-    path: str | os.PathLike,
-    demos: Sequence[Mapping[str, Any]],
-    env_args: Mapping[str, Any],
-    *,
-    seed: int = 0,
-    valid_fraction: float = VALID_FRACTION,
-    attrs: Mapping[str, Any] | None = None,
-) -> Path:
-    """Write ``demos`` to a robomimic file at ``path`` in one call (see :class:`RobomimicWriter`).
-
-    Examples:
-        >>> import tempfile
-        >>> demo = {"obs": {"object": np.zeros((2, 10))}, "next_obs": {"object": np.zeros((2, 10))},
-        ...         "actions": np.zeros((2, 7)), "rewards": np.zeros(2), "dones": np.array([0, 1]),
-        ...         "states": np.zeros((2, 32)), "model_file": "<mujoco/>"}
-        >>> write_robomimic_hdf5(tempfile.mkdtemp() + "/one.hdf5", [demo], {"env_name": "Lift"}).name
-        'one.hdf5'
-    """
-    if not demos:
-        raise ValueError("write_robomimic_hdf5 needs at least one demo")
-    with RobomimicWriter(path, env_args, seed=seed, valid_fraction=valid_fraction, attrs=attrs) as writer:
-        for demo in demos:
-            writer.add_demo(demo)
-    return writer.path
-
-
-# ----------------------------------------------------------------------------- datasets
-
-
-def robomimic_datasets_root(root: str | os.PathLike | None = None) -> Path:
-    """Folder of generated robomimic files: ``root``, else ``$TORCHRL_CDP_ROBOMIMIC_PATH``,
-    else ``~/.cache/torchrl_cdp/robomimic``.
-
-    Examples:
-        >>> robomimic_datasets_root("/data/robomimic")
-        PosixPath('/data/robomimic')
-    """
-    if root is not None:
-        return Path(root).expanduser()
-    env_root = os.environ.get(ROOT_ENV_VAR)
-    if env_root:
-        return Path(env_root).expanduser()
-    return Path.home() / ".cache" / "torchrl_cdp" / "robomimic"
-
-
-def robomimic_dataset_path(
-    task: str,
-    num_demos: int,
-    *,
-    root: str | os.PathLike | None = None,
-    seed: int = 0,
-    images: bool = False,
-    image_size: int = 84,
-) -> Path:
-    """Default file of a scripted dataset, laid out as robomimic's ``<task>/<kind>/<obs>.hdf5``.
-
-    Examples:
-        >>> robomimic_dataset_path("lift", 200, root="/data").as_posix()
-        '/data/lift/scripted/low_dim-200demos-seed0-v0.hdf5'
-        >>> robomimic_dataset_path("can", 50, root="/data", images=True).name
-        'image84-50demos-seed0-v0.hdf5'
-    """
-    _check_task(task)
-    kind = f"image{_check_image_size(image_size)}" if images else "low_dim"
-    name = f"{kind}-{int(num_demos)}demos-seed{int(seed)}-v{DATASET_VERSION}.hdf5"
-    return robomimic_datasets_root(root) / task / "scripted" / name
-
-
-def _generation_settings(task: str, num_demos: int, seed: int, images: bool, image_size: int) -> dict[str, Any]:
-    return {
-        "task": task,
-        "num_demos": int(num_demos),
-        "seed": int(seed),
-        "images": bool(images),
-        "image_size": int(image_size),
-        "version": DATASET_VERSION,
-    }
-
-
-def _check_generation_args(task: str, num_demos: int, image_size: int, max_attempts: int | None) -> None:
-    _check_task(task)
-    _check_image_size(image_size)
-    if isinstance(num_demos, bool) or not isinstance(num_demos, (int, np.integer)) or num_demos < 1:
-        raise ValueError(f"num_demos must be an int >= 1, got {num_demos!r}")
-    if max_attempts is not None and max_attempts < num_demos:
-        raise ValueError(f"max_attempts must be >= num_demos ({num_demos}), got {max_attempts}")
-
-
-def generate_robomimic_dataset(
-    task: str,
-    num_demos: int,
-    path: str | os.PathLike | None = None,
-    *,
-    root: str | os.PathLike | None = None,
-    seed: int = 0,
-    images: bool = False,
-    image_size: int = 84,
-    max_attempts: int | None = None,
-    progress: bool = True,
-) -> Path:
-    """Collect ``num_demos`` successful scripted demos of ``task`` and write a robomimic file.
-
-    ``path`` defaults to :func:`robomimic_dataset_path` under ``root``; an existing file raises
-    ``FileExistsError``. Attempt ``k`` resets robosuite's generator to ``(seed, k)``, so the
-    file is a function of the settings. Approach modes are balanced over the kept demos (a
-    seeded shuffle of repeated cycles). Failed attempts are dropped; ``RuntimeError`` after
-    ``max_attempts`` (default ``2 * num_demos + 10``). The ``data`` group's
-    ``torchrl_cdp_generation`` attribute records the settings, the attempts and the expert's
-    success rate.
-
-    Examples:
-        >>> import h5py, tempfile
-        >>> path = generate_robomimic_dataset("lift", 1, root=tempfile.mkdtemp(), progress=False)
-        >>> with h5py.File(path) as f:
-        ...     f["data/demo_0/obs/object"].shape[1], f["data/demo_0/actions"].shape[1]
-        (10, 7)
-    """
-    _check_generation_args(task, num_demos, image_size, max_attempts)
-    image_size = int(image_size)
-    path = Path(path) if path is not None else robomimic_dataset_path(
-        task, num_demos, root=root, seed=seed, images=images, image_size=image_size
-    )
-    if path.exists():
-        raise FileExistsError(f"{path} already exists; delete it or use ensure_robomimic_dataset to reuse it")
-    max_attempts = 2 * num_demos + 10 if max_attempts is None else int(max_attempts)
-    if images:
-        check_offscreen_rendering()
-    from tqdm.auto import tqdm
-
-    env_args = robomimic_env_args(task, images=images, image_size=image_size)
-    # rollouts run without cameras (failed attempts cost no rendering, and the demos do not depend
-    # on `images`); observations, images included, are then extracted from the states
-    rollout_env = make_robosuite_env(robomimic_env_args(task, image_size=image_size), seed=seed)
-    obs_env = make_robosuite_env(env_args, seed=seed) if images else rollout_env  # reset() clears the sim
-    plan_rng = np.random.default_rng([seed, 1])
-    cycles = -(-num_demos // len(APPROACH_MODES))
-    approaches = [str(mode) for _ in range(cycles) for mode in plan_rng.permutation(APPROACH_MODES)]
-    attempts = 0
-    writer = RobomimicWriter(path, env_args, seed=seed)
-    try:
-        with tqdm(total=num_demos, desc=f"scripted {task} demos", unit="demo", disable=not progress) as bar:
-            while writer.num_demos < num_demos:
-                if attempts >= max_attempts:
-                    raise RuntimeError(
-                        f"only {writer.num_demos} of {num_demos} scripted {task} demos succeeded in "
-                        f"{attempts} attempts; raise max_attempts"
-                    )
-                _seed_env(rollout_env, [seed, attempts])
-                rollout_env.reset()
-                rng = np.random.default_rng([seed, 2, attempts])
-                plan = sample_expert_plan(task, rng, approach=approaches[writer.num_demos])
-                demo = collect_scripted_demo(rollout_env, task, plan, rng)
-                attempts += 1
-                if demo is None:
-                    continue
-                obs = observations_from_states(
-                    obs_env, demo["model_file"], demo["states"], prime_cache=task in _PRIMED_TASKS
-                )
-                demo["obs"] = {key: value[:-1] for key, value in obs.items()}
-                demo["next_obs"] = {key: value[1:] for key, value in obs.items()}
-                demo["states"] = demo["states"][:-1]
-                demo["ep_info"]["attempt"] = attempts - 1
-                writer.add_demo(demo)
-                bar.update(1)
-                bar.set_postfix(success_rate=f"{writer.num_demos / attempts:.2f}")
-        writer.attrs[GENERATION_ATTR] = {
-            **_generation_settings(task, num_demos, seed, images, image_size),
-            "attempts": attempts,
-            "success_rate": writer.num_demos / attempts,
-            "generator": "torchrl_cdp.data.scripted_demos",
-        }
-        return writer.close()
-    except BaseException:
-        writer.abort()
-        raise
-    finally:
-        rollout_env.close()
-        if obs_env is not rollout_env:
-            obs_env.close()
-
-
-def ensure_robomimic_dataset(
-    task: str,
-    num_demos: int,
-    path: str | os.PathLike | None = None,
-    *,
-    root: str | os.PathLike | None = None,
-    seed: int = 0,
-    images: bool = False,
-    image_size: int = 84,
-    max_attempts: int | None = None,
-    progress: bool = True,
-) -> Path:
-    """Path of a scripted robomimic dataset, generated on first use.
-
-    Reuses ``path`` (default :func:`robomimic_dataset_path`) when it holds a complete file
-    generated with the same settings; any other file there raises ``ValueError`` naming it.
-
-    Examples:
-        >>> import tempfile
-        >>> root = tempfile.mkdtemp()
-        >>> first = ensure_robomimic_dataset("lift", 1, root=root, progress=False)
-        >>> ensure_robomimic_dataset("lift", 1, root=root) == first   # reused, not regenerated
-        True
-    """
-    import h5py
-
-    _check_generation_args(task, num_demos, image_size, max_attempts)
-    path = Path(path) if path is not None else robomimic_dataset_path(
-        task, num_demos, root=root, seed=seed, images=images, image_size=image_size
-    )
-    if not path.exists():
-        return generate_robomimic_dataset(
-            task, num_demos, path, seed=seed, images=images, image_size=image_size,
-            max_attempts=max_attempts, progress=progress,
-        )
-    expected = _generation_settings(task, num_demos, seed, images, image_size)
-    found: dict[str, Any] = {}
-    num_found = None
-    try:
-        with h5py.File(path, "r") as f:
-            generation = json.loads(f["data"].attrs.get(GENERATION_ATTR, "{}"))
-            found = {key: generation.get(key) for key in expected}
-            num_found = sum(1 for name in f["data"] if name.startswith("demo_"))
-    except (OSError, KeyError, ValueError) as error:
-        raise ValueError(f"{path} exists but is not a readable robomimic file ({error}); delete it to regenerate") from error
-    if found != expected or num_found != num_demos:
-        raise ValueError(
-            f"{path} exists but was not generated with {expected} (found settings {found}, "
-            f"{num_found} demos); delete that file to regenerate it"
-        )
-    return path

@@ -2,8 +2,8 @@
 
 Usage::
 
-    python -m torchrl_cdp.data.generate pointmaze --maze medium --steps 1000000 [--seed 0] [--root DIR]
-    python -m torchrl_cdp.data.generate robomimic --task lift --demos 200 [--images] [--seed 0] [--out FILE]
+    python -m torchrl_cdp.experts.generate pointmaze --maze medium --steps 1000000 [--seed 0] [--root DIR]
+    python -m torchrl_cdp.experts.generate robomimic --task lift --demos 200 [--images] [--seed 0] [--out FILE]
 
 ``--task`` is ``lift`` (Lift), ``can`` (PickPlaceCan) or ``square`` (NutAssemblySquare).
 
@@ -24,11 +24,11 @@ from typing import Sequence
 
 from torchrl_cdp.data.paths import datasets_root
 from torchrl_cdp.data.pointmaze import MAZE_ENV_IDS, ensure_pointmaze_dataset, pointmaze_dataset_id
-from torchrl_cdp.data.scripted_demos import ROBOMIMIC_TASKS
+from torchrl_cdp.experts.robosuite_experts import SCRIPTED_TASKS
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m torchrl_cdp.data.generate", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m torchrl_cdp.experts.generate", description=__doc__.split("\n\n")[0])
     tasks = parser.add_subparsers(dest="task", required=True)
     pointmaze = tasks.add_parser("pointmaze", help="noisy BFS+PD expert on gymnasium-robotics PointMaze")
     pointmaze.add_argument("--maze", choices=sorted(MAZE_ENV_IDS), required=True)
@@ -44,8 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     robomimic = tasks.add_parser("robomimic", help="scripted robosuite demos written in Robomimic HDF5 format")
     # dest differs from "task", which names the subcommand
     robomimic.add_argument(
-        "--task", dest="robomimic_task", choices=sorted(ROBOMIMIC_TASKS), required=True,
-        help=", ".join(f"{task} ({env_name})" for task, env_name in ROBOMIMIC_TASKS.items()),
+        "--task", dest="robomimic_task", choices=sorted(SCRIPTED_TASKS), required=True,
+        help=", ".join(f"{task} ({env_name})" for task, env_name in SCRIPTED_TASKS.items()),
     )
     robomimic.add_argument("--demos", type=int, default=200, help="successful demos to keep (default 200)")
     robomimic.add_argument("--images", action="store_true", help="also store agentview / eye-in-hand images")
@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _robomimic(args: argparse.Namespace) -> int:
     import h5py
 
-    from torchrl_cdp.data.scripted_demos import GENERATION_ATTR, ensure_robomimic_dataset, robomimic_dataset_path
+    from torchrl_cdp.experts.datasets import GENERATION_ATTR, ensure_robomimic_dataset, robomimic_dataset_path
 
     if args.demos < 1:
         raise SystemExit(f"--demos must be >= 1, got {args.demos}")

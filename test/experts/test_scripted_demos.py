@@ -17,9 +17,9 @@ import pytest
 h5py = pytest.importorskip("h5py")
 robosuite = pytest.importorskip("robosuite")
 
-from torchrl_cdp.data import scripted_demos  # noqa: E402
-from torchrl_cdp.data.generate import main as generate_main  # noqa: E402
-from torchrl_cdp.data.scripted_demos import (  # noqa: E402
+from torchrl_cdp.envs.robosuite import robomimic_env_args  # noqa: E402
+from torchrl_cdp.experts import datasets, generate, replay, robosuite_experts, writer  # noqa: E402
+from torchrl_cdp.experts import (  # noqa: E402
     APPROACH_MODES,
     CARRY_MODES,
     GENERATION_ATTR,
@@ -30,10 +30,11 @@ from torchrl_cdp.data.scripted_demos import (  # noqa: E402
     make_robosuite_env,
     observations_from_states,
     robomimic_dataset_path,
-    robomimic_env_args,
     sample_expert_plan,
     write_robomimic_hdf5,
 )
+
+generate_main = generate.main
 
 NUM_DEMOS = 3
 LOWDIM_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
@@ -123,7 +124,7 @@ def test_states_rebuild_recorded_observations(lift_file):
         for t, state in enumerate(demo["states"][()]):
             env.sim.set_state_from_flattened(state)
             env.sim.forward()
-            obs = scripted_demos.robomimic_observation(env._get_observations(force_update=True))
+            obs = replay.robomimic_observation(env._get_observations(force_update=True))
             assert set(obs) == set(demo["obs"])
             for key, value in obs.items():
                 # qacc depends on the solver's warm start, which the flattened state does not hold
@@ -287,7 +288,7 @@ def test_square_observations_match_the_env_wrapper(square_file):
         obs = np.concatenate([demo[f"obs/{key}"][()] for key in ROBOMIMIC_LOWDIM_KEYS], axis=-1)
         next_obs = np.concatenate([demo[f"next_obs/{key}"][()] for key in ROBOMIMIC_LOWDIM_KEYS], axis=-1)
         # the generator reset robosuite's generator to (seed, attempt): the wrapper's reset starts there too
-        scripted_demos._seed_env(env.robosuite_env, [0, json.loads(demo.attrs["ep_info"])["attempt"]])
+        replay._seed_env(env.robosuite_env, [0, json.loads(demo.attrs["ep_info"])["attempt"]])
         td = env.reset()
         np.testing.assert_array_equal(env.robosuite_env.sim.get_state().flatten(), demo["states"][0])
         # exact, the nut-to-eef pose included (robosuite's reset observation leaves it stale)
@@ -371,7 +372,7 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="num_demos must be an int >= 1"):
         generate_robomimic_dataset("lift", 0)
     with pytest.raises(ValueError, match="image_size must be an int >= 8"):
-        robomimic_env_args("lift", images=True, image_size=4)
+        generate_robomimic_dataset("lift", 1, images=True, image_size=4)
     with pytest.raises(ValueError, match="max_attempts must be >= num_demos"):
         ensure_robomimic_dataset("lift", 3, max_attempts=2)
     with pytest.raises(ValueError, match="approach must be one of"):
@@ -395,8 +396,8 @@ class _NoEnv:
 
 
 def test_failed_collection_raises_and_leaves_no_file(tmp_path, monkeypatch):
-    monkeypatch.setattr(scripted_demos, "make_robosuite_env", lambda *args, **kwargs: _NoEnv())
-    monkeypatch.setattr(scripted_demos, "collect_scripted_demo", lambda *args, **kwargs: None)
+    monkeypatch.setattr(datasets, "make_robosuite_env", lambda *args, **kwargs: _NoEnv())
+    monkeypatch.setattr(datasets, "collect_scripted_demo", lambda *args, **kwargs: None)
     with pytest.raises(RuntimeError, match="only 0 of 1 scripted lift demos succeeded in 2 attempts"):
         generate_robomimic_dataset("lift", 1, tmp_path / "never.hdf5", max_attempts=2, progress=False)
     assert list(tmp_path.iterdir()) == []
@@ -434,7 +435,7 @@ def test_images_from_states(lift_file, tmp_path):
         demo = f["data/demo_0"]
         steps = [0, len(demo["states"]) // 2, len(demo["states"]) - 1]
         states = demo["states"][steps]
-        env = make_robosuite_env(robomimic_env_args("lift", images=True, image_size=32))
+        env = make_robosuite_env(robomimic_env_args("lift", images=True, camera_size=32))
         obs = observations_from_states(env, demo.attrs["model_file"], states)
         env.close()
         for key in ("agentview_image", "robot0_eye_in_hand_image"):
@@ -454,7 +455,8 @@ def test_images_from_states(lift_file, tmp_path):
         np.testing.assert_array_equal(stored[()], obs["agentview_image"])
 
 
-def test_docstring_examples(tmp_path, monkeypatch):
+@pytest.mark.parametrize("module", [datasets, generate, replay, robosuite_experts, writer], ids=lambda m: m.__name__)
+def test_docstring_examples(module, tmp_path, monkeypatch):
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # examples write under tmp_path
-    result = doctest.testmod(scripted_demos, optionflags=doctest.NORMALIZE_WHITESPACE)
-    assert result.failed == 0 and result.attempted > 0
+    result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.failed == 0
