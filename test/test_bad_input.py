@@ -735,7 +735,8 @@ def test_minari_dtype(minari_root, case):
 
 def test_minari_nan(minari_root):
     root, ids = minari_root
-    with pytest.raises(ValueError, match=r"observation holds NaN or inf in 4 of 4 rows \(first at row 0\)"):
+    with pytest.raises(ValueError, match=r"'test/nan-v0': observation holds NaN or inf in 4 of 4 rows "
+                                         r"\(first at row 0: episode 0, step 0\)"):
         load_minari_replay_buffer(ids["nan"], root=root)
 
 
@@ -814,8 +815,8 @@ def test_d4rl_dtype(tmp_path, case):
             load_d4rl_replay_buffer(path)
 
 
-@pytest.mark.parametrize("key, match", [("rewards", r"\('next', 'reward'\) holds NaN or inf in 1 of 4 rows"),
-                                        ("actions", "action holds NaN or inf in 1 of 4 rows")],
+@pytest.mark.parametrize("key, match", [("rewards", r"D4RL key 'rewards' holds NaN or inf in 1 of 6 rows \(first at row 0"),
+                                        ("actions", r"D4RL key 'actions' holds NaN or inf in 1 of 6 rows \(first at row 0")],
                          ids=["nan reward", "inf action"])
 def test_d4rl_nan(tmp_path, key, match):
     arrays = {"rewards": np.arange(6, dtype=np.float64), "actions": np.zeros((6, ACT))}

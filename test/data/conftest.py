@@ -21,3 +21,19 @@ def pointmaze_dataset(tmp_path_factory):
         "umaze", SMALL_STEPS, root, seed=0, num_reference_episodes=2, progress=False
     )
     return root, dataset_id
+
+
+def truncate_file(path) -> None:
+    """Cut an HDF5 file in half, as an interrupted download or copy leaves it."""
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def corrupt_chunk(path, dataset: str) -> None:
+    """Overwrite the first stored chunk of a compressed HDF5 dataset: the file opens, reading fails."""
+    import h5py
+
+    with h5py.File(path, "r") as file:
+        info = file[dataset].id.get_chunk_info(0)
+    with open(path, "r+b") as raw:
+        raw.seek(info.byte_offset)
+        raw.write(b"\xff" * info.size)

@@ -1,12 +1,16 @@
 """D4RL HDF5 loader on small synthetic files written with h5py."""
 from __future__ import annotations
 
+import re
+
 import h5py
 import numpy as np
 import pytest
 import torch
 
 from torchrl_cdp.data import load_d4rl_replay_buffer, load_d4rl_transitions
+
+from .conftest import corrupt_chunk, truncate_file
 
 # three episodes in one stream: 4 rows ending in a timeout, 3 ending in a terminal,
 # 2 cut by the end of the file (no flag)
@@ -102,3 +106,60 @@ def test_length_mismatch_is_named(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="D4RL file"):
         load_d4rl_transitions(tmp_path / "nope.hdf5")
+
+
+# ---------------------------------------------------------------- damaged files and non-finite values
+
+
+def _write_compressed(path):
+    arrays = _write(path)
+    with h5py.File(path, "a") as file:  # the same actions, stored in gzip chunks
+        del file["actions"]
+        file.create_dataset("actions", data=arrays["actions"].numpy(), chunks=(N, ACT_DIM), compression="gzip")
+    return arrays
+
+
+def test_truncated_file_error_names_the_file(tmp_path):
+    path = tmp_path / "hopper-medium-replay-v2.hdf5"
+    _write(path)
+    truncate_file(path)
+    with pytest.raises(ValueError, match=f"D4RL file {re.escape(str(path))} could not be read .*truncated or corrupt"):
+        load_d4rl_transitions(path)
+    with pytest.raises(ValueError, match=f"D4RL file {re.escape(str(path))} could not be read"):
+        load_d4rl_replay_buffer(path)
+
+
+def test_corrupt_chunk_error_names_the_file(tmp_path):
+    path = tmp_path / "hopper-medium-replay-v2.hdf5"
+    arrays = _write_compressed(path)
+    torch.testing.assert_close(load_d4rl_transitions(path)["action"], arrays["actions"])  # readable before
+    corrupt_chunk(path, "actions")
+    with pytest.raises(ValueError, match=f"D4RL file {re.escape(str(path))} could not be read .*truncated or corrupt"):
+        load_d4rl_transitions(path)
+
+
+@pytest.mark.parametrize("key, row", [("observations", 5), ("actions", 2), ("rewards", 8), ("next_observations", 0),
+                                      ("terminals", 1)])
+def test_transitions_check_every_value_with_the_file_row(tmp_path, key, row):
+    path = tmp_path / "hopper-medium-replay-v2.hdf5"
+    _write(path)
+    with h5py.File(path, "a") as file:
+        value = file[key][()].astype(np.float64)
+        value[row] = np.nan if row % 2 else np.inf
+        del file[key]
+        file[key] = value
+    with pytest.raises(ValueError, match=fr"D4RL file {re.escape(str(path))}: D4RL key '{key}' holds NaN or inf in 1 of {N} rows "
+                                         fr"\(first at row {row}, counting the rows as stored\)"):
+        load_d4rl_transitions(path)
+
+
+def test_nan_row_is_the_file_row_after_dropped_rows(tmp_path):
+    # without next_observations the timed-out row 3 is dropped: file row 5 is transition row 4
+    path = tmp_path / "hopper-medium-replay-v2.hdf5"
+    _write(path, next_observations=False)
+    with h5py.File(path, "a") as file:
+        actions = file["actions"][()]
+        actions[5] = np.nan
+        file["actions"][...] = actions
+    with pytest.raises(ValueError, match=r"'actions' holds NaN or inf in 1 of 9 rows \(first at row 5,"):
+        load_d4rl_replay_buffer(path)

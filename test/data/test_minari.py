@@ -1,7 +1,10 @@
 """Minari loader: every transition against Minari's own reader, layout, errors."""
 from __future__ import annotations
 
+import re
+
 import gymnasium as gym
+import h5py
 import minari
 import numpy as np
 import pytest
@@ -16,7 +19,7 @@ from torchrl_cdp.data import (
     make_pointmaze_env,
 )
 
-from .conftest import SMALL_STEPS
+from .conftest import SMALL_STEPS, truncate_file
 
 
 def _reader_dataset(root, dataset_id, monkeypatch):
@@ -235,3 +238,46 @@ def test_box_observations_match_reader(isolated_minari_root):
         load_minari_transitions("test/box/tiny-v0", observation_keys=["observation"])
     rb = load_minari_replay_buffer("test/box/tiny-v0", batch_size=5, prefetch=2)
     assert rb.sample()["observation"].shape == (5, 3)
+
+
+# ---------------------------------------------------------------- damaged files and non-finite values
+
+
+def _main_file(dataset_id: str):
+    from torchrl_cdp.data.paths import datasets_root
+
+    return datasets_root() / dataset_id / "data" / "main_data.hdf5"
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_truncated_file_error_names_the_dataset(isolated_minari_root):
+    _box_dataset("test/box/cut-v0")
+    folder = isolated_minari_root / "test/box/cut-v0" / "data"
+    truncate_file(_main_file("test/box/cut-v0"))
+    match = rf"Minari dataset 'test/box/cut-v0': reading its episodes from {re.escape(str(folder))} failed .*truncated"
+    with pytest.raises(ValueError, match=match):
+        load_minari_transitions("test/box/cut-v0")
+    with pytest.raises(ValueError, match=match):
+        load_minari_replay_buffer("test/box/cut-v0")
+
+
+# (h5py key, episode, index in that episode's array) -> (our key, transition row, episode, step); the
+# episodes have 4, 3, 5 and 2 steps, and observation index 4 of episode 0 is its final one (next only)
+@pytest.mark.parametrize("where, expected", [
+    (("observations", 2, 1), ("observation", 8, 2, 1)),
+    (("actions", 1, 0), ("action", 4, 1, 0)),
+    (("rewards", 3, 1), (r"\('next', 'reward'\)", 13, 3, 1)),
+    (("observations", 0, 4), (r"\('next', 'observation'\)", 3, 0, 3)),
+], ids=["nan observation", "inf action", "nan reward", "nan final observation"])
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_transitions_check_every_value(isolated_minari_root, where, expected):
+    (h5_key, episode, index), (key, row, episode_id, step) = where, expected
+    _box_dataset("test/box/nan-v0")
+    with h5py.File(_main_file("test/box/nan-v0"), "a") as file:
+        values = file[f"episode_{episode}/{h5_key}"][()]
+        values[index] = np.inf if h5_key == "actions" else np.nan
+        file[f"episode_{episode}/{h5_key}"][...] = values
+    match = (rf"Minari dataset 'test/box/nan-v0': {key} holds NaN or inf in 1 of 14 rows "
+             rf"\(first at row {row}: episode {episode_id}, step {step}\)")
+    with pytest.raises(ValueError, match=match):
+        load_minari_transitions("test/box/nan-v0")

@@ -5,6 +5,7 @@ import doctest
 import gc
 import io
 import json
+import re
 import tempfile
 
 import h5py
@@ -24,6 +25,8 @@ from torchrl_cdp.data.robomimic import (
     make_robomimic_replay_buffer,
 )
 from torchrl_cdp.data.transforms import ObservationNormStats, select_episodes
+
+from .conftest import corrupt_chunk, truncate_file
 
 LOWDIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
 IMAGES = ("agentview_image", "robot0_eye_in_hand_image")
@@ -368,6 +371,29 @@ def test_not_hdf5_and_missing_file(tmp_path):
         load_robomimic(path)
     with pytest.raises(FileNotFoundError, match="not found"):
         load_robomimic(tmp_path / "missing.hdf5")
+
+
+def test_truncated_file_error_names_the_file(tmp_path):
+    path = tmp_path / "lift.hdf5"
+    write_robomimic(path, images=False)
+    truncate_file(path)
+    match = f"{re.escape(str(path))} is an HDF5 file that cannot be opened .*truncated or corrupt"
+    with pytest.raises(ValueError, match=match):
+        load_robomimic(path)
+    with pytest.raises(ValueError, match=match):
+        list_robomimic_demos(path)
+
+
+def test_corrupt_chunk_error_names_the_file(tmp_path):
+    path = tmp_path / "lift.hdf5"
+    written = write_robomimic(path, images=False)
+    with h5py.File(path, "a") as file:  # demo_2's actions, stored in gzip chunks
+        del file["data/demo_2/actions"]
+        file.create_dataset("data/demo_2/actions", data=written["demo_2"]["actions"], chunks=True, compression="gzip")
+    assert load_robomimic(path).data.batch_size[0] == sum(LENGTHS.values())  # readable before
+    corrupt_chunk(path, "data/demo_2/actions")
+    with pytest.raises(ValueError, match=f"reading {re.escape(str(path))} failed .*truncated or corrupt"):
+        load_robomimic(path)
 
 
 def test_d4rl_layout_rejected(tmp_path):

@@ -12,6 +12,10 @@ episode is dropped; a terminal row is kept (its next observation is never bootst
 from, so it is set to the row's own observation rather than the first observation of
 the next episode). After dropping, the new last row of the episode is marked
 ``truncated`` so that ``("next", "done")`` marks every episode boundary.
+
+Every value of the file is checked, dropped rows included: a NaN or inf raises ``ValueError``
+naming the key and the row in the file. A file h5py cannot read (truncated, corrupt) raises
+``ValueError`` naming the file.
 """
 from __future__ import annotations
 
@@ -39,6 +43,20 @@ def _as_2d(name: str, value: np.ndarray, num_rows: int) -> np.ndarray:
             f"(the length of 'observations'); shape {value.shape}"
         )
     return value.reshape(num_rows, -1)
+
+
+def _check_finite(arrays: dict[str, np.ndarray], num_rows: int) -> None:
+    """Raise ``ValueError`` at the first key holding NaN or inf, naming its rows as stored (before any is dropped)."""
+    for key in (*D4RL_KEYS, *D4RL_OPTIONAL_KEYS):
+        if key not in arrays or not np.issubdtype(np.asarray(arrays[key]).dtype, np.floating):
+            continue
+        finite = np.isfinite(np.asarray(arrays[key]).reshape(num_rows, -1)).all(-1)
+        if not finite.all():
+            bad = np.flatnonzero(~finite)
+            raise ValueError(
+                f"D4RL key {key!r} holds NaN or inf in {bad.size} of {num_rows} rows (first at row {bad[0]}, "
+                "counting the rows as stored); clean the data or drop those rows"
+            )
 
 
 def transitions_from_d4rl_arrays(arrays: dict[str, np.ndarray]) -> TensorDict:
@@ -94,6 +112,7 @@ def transitions_from_d4rl_arrays(arrays: dict[str, np.ndarray]) -> TensorDict:
         next_observations = np.concatenate([observations[1:], observations[-1:]])
         next_observations[terminals] = observations[terminals]
         keep = ~ends | terminals
+    _check_finite(arrays, n)  # before rows are dropped: the row numbers are the stored ones
     if not keep.any():
         raise ValueError("no D4RL row has a known next observation (every episode has one step)")
 
@@ -145,16 +164,24 @@ def load_d4rl_transitions(path: str | os.PathLike) -> TensorDict:
         )
     if not h5py.is_hdf5(path):
         raise ValueError(f"D4RL file {path} is not an HDF5 file (no HDF5 signature); pass an original D4RL .hdf5 file")
-    with h5py.File(path, "r") as file:
-        present = [key for key in (*D4RL_KEYS, *D4RL_OPTIONAL_KEYS) if key in file]
-        missing = [key for key in D4RL_KEYS if key not in file]
-        if missing:
-            raise ValueError(
-                f"D4RL file {path} lacks keys {missing}; expected {list(D4RL_KEYS)} "
-                f"(+ optional {list(D4RL_OPTIONAL_KEYS)}), found {sorted(file.keys())}"
-            )
-        arrays = {key: file[key][()] for key in present}
-    return transitions_from_d4rl_arrays(arrays)
+    try:
+        with h5py.File(path, "r") as file:
+            present = [key for key in (*D4RL_KEYS, *D4RL_OPTIONAL_KEYS) if key in file]
+            missing = [key for key in D4RL_KEYS if key not in file]
+            if missing:
+                raise ValueError(
+                    f"D4RL file {path} lacks keys {missing}; expected {list(D4RL_KEYS)} "
+                    f"(+ optional {list(D4RL_OPTIONAL_KEYS)}), found {sorted(file.keys())}"
+                )
+            arrays = {key: file[key][()] for key in present}
+    except OSError as err:  # h5py's errors name neither the file nor what to do
+        raise ValueError(
+            f"D4RL file {path} could not be read ({err}); it is truncated or corrupt: download it again"
+        ) from err
+    try:
+        return transitions_from_d4rl_arrays(arrays)
+    except ValueError as err:
+        raise ValueError(f"D4RL file {path}: {err}") from None
 
 
 def load_d4rl_replay_buffer(

@@ -162,6 +162,41 @@ def _flat_actions(actions: Any, num_steps: int) -> np.ndarray:
     return np.asarray(actions, dtype=np.float32).reshape(num_steps, -1)
 
 
+def _episodes(dataset: Any):
+    """``dataset.iterate_episodes()``, with h5py's bare ``OSError`` turned into a ``ValueError``
+    naming the dataset and its folder."""
+    episodes = iter(dataset.iterate_episodes())
+    while True:
+        try:
+            episode = next(episodes)
+        except StopIteration:
+            return
+        except OSError as err:
+            raise ValueError(
+                f"Minari dataset {dataset.spec.dataset_id!r}: reading its episodes from {dataset.spec.data_path} "
+                f"failed ({err}); a file there is truncated or corrupt: delete that folder and download or "
+                "generate the dataset again"
+            ) from err
+        yield episode
+
+
+def _check_finite(data: dict[str, torch.Tensor], dataset_id: str) -> None:
+    """Raise ``ValueError`` at the first non-finite column, naming the episode and step of its first bad row."""
+    n = data["episode"].shape[0]
+    for name, key in (("obs", "observation"), ("action", "action"), ("next_obs", ("next", "observation")),
+                      ("reward", ("next", "reward"))):
+        finite = torch.isfinite(data[name]).reshape(n, -1).all(-1)
+        if not bool(finite.all()):
+            bad = (~finite).nonzero().flatten()
+            first = int(bad[0])
+            episode = int(data["episode"][first])
+            step = int((data["episode"][:first] == episode).sum())
+            raise ValueError(
+                f"Minari dataset {dataset_id!r}: {key} holds NaN or inf in {bad.numel()} of {n} rows (first at "
+                f"row {first}: episode {episode}, step {step}); clean the dataset or drop those episodes"
+            )
+
+
 def load_minari_transitions(
     dataset: str | Any,
     *,
@@ -175,6 +210,8 @@ def load_minari_transitions(
     ``next/terminated`` and ``next/truncated`` are Minari's terminations/truncations,
     except that an episode whose last step has neither flag gets ``truncated`` there, so
     ``next/done`` (their union) marks every episode end; ``episode`` is Minari's episode id.
+    A NaN or inf value raises ``ValueError`` naming the key, the episode and the step; a file
+    that cannot be read (truncated, corrupt) a ``ValueError`` naming the dataset and its folder.
 
     Examples:
         >>> import tempfile
@@ -192,7 +229,7 @@ def load_minari_transitions(
     columns: dict[str, list[np.ndarray]] = {
         name: [] for name in ("obs", "next_obs", "action", "reward", "terminated", "truncated", "episode")
     }
-    for episode in dataset.iterate_episodes():
+    for episode in _episodes(dataset):
         num_steps = len(episode)
         observations = flatten_observation(episode.observations, keys, batch_ndim=1)
         if observations.shape[0] != num_steps + 1:
@@ -214,6 +251,7 @@ def load_minari_transitions(
     if not columns["obs"]:
         raise ValueError(f"Minari dataset {dataset.spec.dataset_id!r} has no episodes")
     data = {name: torch.from_numpy(np.concatenate(parts)) for name, parts in columns.items()}
+    _check_finite(data, dataset.spec.dataset_id)
     return TensorDict(
         {
             "observation": data["obs"],

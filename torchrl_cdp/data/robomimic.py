@@ -30,6 +30,7 @@ last step at the end of a slice, not the first observation at the start.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -211,10 +212,28 @@ def _open(path: Path):
     try:
         return h5py.File(path, "r")
     except OSError as err:
+        if h5py.is_hdf5(path):  # the HDF5 signature is there, the rest is not readable
+            raise ValueError(
+                f"{path} is an HDF5 file that cannot be opened ({err}); it is truncated or corrupt: "
+                "generate or download it again"
+            ) from err
         raise ValueError(
             f"{path} is not an HDF5 file ({err}); expected a robomimic dataset: an HDF5 file with "
             "groups data/demo_<N> holding actions, rewards, dones and obs/<key>"
         ) from None
+
+
+@contextlib.contextmanager
+def _reading(path: Path):
+    """Turn h5py's bare ``OSError`` on a damaged dataset into a ``ValueError`` naming the file."""
+    try:
+        yield
+    except (FileNotFoundError, PermissionError):
+        raise
+    except OSError as err:
+        raise ValueError(
+            f"reading {path} failed ({err}); the file is truncated or corrupt: generate or download it again"
+        ) from err
 
 
 def _demo_names(file, path: Path) -> list[str]:
@@ -263,7 +282,7 @@ def list_robomimic_demos(path: str | os.PathLike, split: str | None = None) -> l
         FileNotFoundError: robomimic dataset /nonexistent.hdf5 not found (no such file)
     """
     path = Path(path).expanduser()
-    with _open(path) as file:
+    with _open(path) as file, _reading(path):
         demos = _demo_names(file, path)
         return demos if split is None else _split_names(file, path, split, demos)
 
@@ -431,7 +450,7 @@ def load_robomimic(
     if isinstance(action_bounds, str) and action_bounds != "data":
         raise ValueError(f"action_bounds must be 'data', a (low, high) pair or None, got {action_bounds!r}")
 
-    with _open(path) as file:
+    with _open(path) as file, _reading(path):
         all_demos = _demo_names(file, path)
         demos = all_demos if split is None else _split_names(file, path, split, all_demos)
         if data_fraction < 1:
