@@ -1,42 +1,77 @@
-"""Denoiser backbones: shapes, gradients, input validation, sizes."""
+"""Denoiser backbones: the contract every registered backbone keeps (shapes, independent samples,
+gradients, input checks), written once over the registry; then the MLPs' own sizes and layers."""
 import math
 
 import pytest
 import torch
 
-from torchrl_cdp.nn import DENOISERS, DQLMLPDenoiser, Mish, ResidualMLPDenoiser, SinusoidalTimeEmbedding, make_denoiser
+from torchrl_cdp.nn import (
+    DENOISERS,
+    SEQUENCE_DENOISERS,
+    DQLMLPDenoiser,
+    Mish,
+    ResidualMLPDenoiser,
+    SinusoidalTimeEmbedding,
+    make_denoiser,
+)
+
+#: a small setting of every registered backbone; a backbone added to the registry must get one here
+SMALL = {
+    "dql_mlp": {"hidden_dim": 32},
+    "residual_mlp": {"hidden_dim": 32},
+    "dit": {"d_model": 16, "num_layers": 2, "num_heads": 2},
+    "unet": {"down_dims": (8, 16), "kernel_size": 3, "n_groups": 4, "step_embed_dim": 4},
+}
+BACKBONES = sorted({**DENOISERS, **SEQUENCE_DENOISERS})
+# an action chunk of 4 steps of 2 numbers: the MLPs see it flat (8), DiT and UNet as a sequence
+ACTION_SHAPE = (4, 2)
+ACTION_DIM = 8
+COND_DIM = 4
 
 
-
-
-SMALL = {"hidden_dim": 32}
-
-
-def _inputs(batch=5, action_dim=3, cond_dim=4, seed=0):
+def _inputs(batch=5, action_dim=ACTION_DIM, cond_dim=COND_DIM, seed=0, dtype=torch.float32):
     gen = torch.Generator().manual_seed(seed)
-    x = torch.randn(batch, action_dim, generator=gen)
-    t = torch.rand(batch, generator=gen) * 0.99 + 0.01
-    cond = torch.randn(batch, cond_dim, generator=gen) if cond_dim else None
+    x = torch.randn(batch, action_dim, generator=gen, dtype=dtype)
+    t = torch.rand(batch, generator=gen, dtype=dtype) * 0.99 + 0.01
+    cond = torch.randn(batch, cond_dim, generator=gen, dtype=dtype) if cond_dim else None
     return x, t, cond
 
 
-@pytest.mark.parametrize("name", sorted(DENOISERS))
-@pytest.mark.parametrize("cond_dim", [0, 4])
-def test_output_shape(name, cond_dim):
-    torch.manual_seed(0)
-    net = make_denoiser(name, action_dim=3, cond_dim=cond_dim, **SMALL)
+def _backbone(name, cond_dim=COND_DIM, seed=0):
+    """The backbone with its zero-initialised tensors (DiT's adaLN-Zero gates and output layer, UNet's
+    GroupNorm biases) drawn at random: a generic, trained-like network, where a zero would hide a path."""
+    torch.manual_seed(seed)
+    net = make_denoiser(name, ACTION_DIM, cond_dim, action_shape=ACTION_SHAPE, **SMALL[name])
+    gen = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for p in net.parameters():
+            if not p.any():
+                p.copy_(0.1 * torch.randn(p.shape, generator=gen))
+    return net
+
+
+def test_every_backbone_has_a_small_setting():
+    assert set(SMALL) == set(BACKBONES)
+
+
+# --- the contract of every registered backbone ---------------------------------------------------------
+
+@pytest.mark.parametrize("name", BACKBONES)
+@pytest.mark.parametrize("cond_dim", [0, COND_DIM])
+def test_shapes_and_dtypes(name, cond_dim):
+    net = _backbone(name, cond_dim)
     x, t, cond = _inputs(cond_dim=cond_dim)
     out = net(x, t, cond)
-    assert out.shape == (5, 3)
-    assert torch.isfinite(out).all()
-    # t as [B, 1] is accepted and means the same
-    torch.testing.assert_close(net(x, t.unsqueeze(-1), cond), out)
+    assert out.shape == (5, ACTION_DIM) and out.dtype == torch.float32 and torch.isfinite(out).all()
+    torch.testing.assert_close(net(x, t.unsqueeze(-1), cond), out)  # t as [B, 1] means the same
+    assert net(x[:1], t[:1], None if cond is None else cond[:1]).shape == (1, ACTION_DIM)
+    x64, t64, cond64 = _inputs(cond_dim=cond_dim, dtype=torch.float64)
+    assert net.double()(x64, t64, cond64).dtype == torch.float64
 
 
-@pytest.mark.parametrize("name", sorted(DENOISERS))
+@pytest.mark.parametrize("name", BACKBONES)
 def test_output_depends_on_every_input(name):
-    torch.manual_seed(0)
-    net = make_denoiser(name, action_dim=3, cond_dim=4, **SMALL)
+    net = _backbone(name)
     x, t, cond = _inputs()
     out = net(x, t, cond)
     assert (net(x + 0.5, t, cond) - out).abs().max() > 1e-4
@@ -44,38 +79,44 @@ def test_output_depends_on_every_input(name):
     assert (net(x, t, cond + 0.5) - out).abs().max() > 1e-4
 
 
-@pytest.mark.parametrize("name", sorted(DENOISERS))
+@pytest.mark.parametrize("name", BACKBONES)
 def test_samples_are_independent(name):
-    # the Jacobian code assumes sample i of the output depends on sample i of the input only
-    torch.manual_seed(0)
-    net = make_denoiser(name, action_dim=3, cond_dim=4, **SMALL)
-    x, t, cond = _inputs()
-    out = net(x, t, cond)
-    x2 = x.clone()
-    x2[0] += 1.0
-    out2 = net(x2, t, cond)
-    torch.testing.assert_close(out2[1:], out[1:])
-    assert (out2[0] - out[0]).abs().max() > 1e-4
+    """The Jacobian of the batch output in the batch's noisy actions, times and conditions is block-diagonal:
+    sample i depends on sample i only (the contraction term's per-sample Jacobians rely on it)."""
+    net = _backbone(name).double()
+    x, t, cond = _inputs(batch=3, dtype=torch.float64)
+    jac_x, jac_t, jac_cond = torch.autograd.functional.jacobian(net, (x, t, cond))
+    # [B, out, B, in]: the (i, j) block is d out_i / d in_j
+    for jac in (jac_x, jac_t.unsqueeze(-1), jac_cond):
+        for i in range(3):
+            for j in range(3):
+                block = jac[i, :, j]
+                if i == j:
+                    assert block.abs().max() > 1e-6, (i, j)
+                else:
+                    assert torch.equal(block, torch.zeros_like(block)), (i, j)
 
 
-@pytest.mark.parametrize("name", sorted(DENOISERS))
+@pytest.mark.parametrize("name", BACKBONES)
 def test_gradients_reach_every_parameter(name):
-    torch.manual_seed(0)
-    net = make_denoiser(name, action_dim=3, cond_dim=4, **SMALL)
-    x, t, cond = _inputs()
-    net(x, t, cond).pow(2).sum().backward()
+    net = _backbone(name)
+    x, t, cond = _inputs(batch=8)
+    target = torch.randn(8, ACTION_DIM, generator=torch.Generator().manual_seed(3))
+    (net(x, t, cond) - target).pow(2).mean().backward()
     for pname, p in net.named_parameters():
         assert p.grad is not None, pname
         assert torch.isfinite(p.grad).all(), pname
         assert p.grad.abs().sum() > 0, pname
 
 
-@pytest.mark.parametrize("name", sorted(DENOISERS))
+@pytest.mark.parametrize("name", BACKBONES)
 def test_bad_shapes_raise(name):
-    net = make_denoiser(name, action_dim=3, cond_dim=4, **SMALL)
+    net = _backbone(name)
     x, t, cond = _inputs()
-    with pytest.raises(ValueError, match=r"noisy_action must have shape \[B, 3\], got \(5, 2\)"):
-        net(x[:, :2], t, cond)
+    with pytest.raises(ValueError, match=r"noisy_action must have shape \[B, 8\], got \(5, 7\)"):
+        net(x[:, :7], t, cond)
+    with pytest.raises(ValueError, match=r"noisy_action must have shape \[B, 8\], got \(5, 4, 2\)"):
+        net(x.reshape(5, *ACTION_SHAPE), t, cond)  # a chunk is passed flat
     with pytest.raises(ValueError, match="noisy_action"):
         net(x[0], t[:1], cond[:1])
     with pytest.raises(ValueError, match=r"t must hold one time per sample \(5\), got shape \(4,\)"):
@@ -85,6 +126,8 @@ def test_bad_shapes_raise(name):
     with pytest.raises(ValueError, match=r"condition must have shape \[5, 4\], got None"):
         net(x, t, None)
 
+
+# --- the MLPs --------------------------------------------------------------------------------------------
 
 def test_residual_mlp_size_at_robomimic_dims():
     # DBC's PearceMlp is "about 0.8M parameters" (METHOD.md section 5); action 7, obs 19 x history 2
