@@ -1,4 +1,5 @@
-"""DiT1dDenoiser: shapes, adaLN-Zero start, gradients, attention, registry; the actor and DBCLoss on
+"""DiT1dDenoiser beyond the denoiser contract (test_denoisers.py): adaLN-Zero start, positions, attention,
+gradients after the zero start, sizes, registry; the actor and DBCLoss on
 action chunks [B, 16, 7] with image observations (matrix-free contraction term), and EMA."""
 
 import pytest
@@ -60,48 +61,29 @@ def dit_param_count(a, h, c, d, layers, ratio=4):
 
 # --- the network -------------------------------------------------------------------------------------
 
+# shapes, dtypes, independent samples, gradients and input checks: the contract in test_denoisers.py
+
 @pytest.mark.parametrize("cond_dim", [0, 10])
-def test_output_shape_dtype_and_zero_start(cond_dim):
+def test_zero_start(cond_dim):
     net = make_net(cond_dim)
     x, t, cond = inputs(cond_dim=cond_dim)
     out = net(x, t, cond)
-    assert out.shape == (5, D) and out.dtype == torch.float32
     # adaLN-Zero: zero output layer, zero gates, so every block is the identity and the prediction is 0
     assert torch.equal(out, torch.zeros_like(out))
     h = torch.randn(5, HORIZON, SMALL["d_model"])
     c = torch.randn(5, SMALL["d_model"])
     torch.testing.assert_close(net.blocks[0](h, c), h)
-    # t as [B, 1] means the same; float64 works
-    net = unzeroed(net)
-    torch.testing.assert_close(net(x, t.unsqueeze(-1), cond), net(x, t, cond))
-    net = net.double()
-    assert net(x.double(), t.double(), None if cond is None else cond.double()).dtype == torch.float64
 
 
-def test_output_depends_on_every_input():
+def test_positions_tell_tokens_apart():
     net = unzeroed(make_net())
     x, t, cond = inputs()
     out = net(x, t, cond)
-    assert (net(x + 0.5, t, cond) - out).abs().max() > 1e-4
-    assert (net(x, t * 0.5, cond) - out).abs().max() > 1e-4
-    assert (net(x, t, cond + 0.5) - out).abs().max() > 1e-4
     # the positional embedding tells tokens apart: swapping two actions does not just swap the outputs
     tokens = x.reshape(5, HORIZON, ACT)
     swapped = tokens[:, [1, 0, *range(2, HORIZON)]].reshape(5, D)
     out_sw = net(swapped, t, cond).reshape(5, HORIZON, ACT)[:, [1, 0, *range(2, HORIZON)]].reshape(5, D)
     assert (out_sw - out).abs().max() > 1e-4
-
-
-def test_samples_are_independent():
-    # the Jacobian estimators assume sample i of the output depends on sample i of the input only
-    net = unzeroed(make_net())
-    x, t, cond = inputs()
-    out = net(x, t, cond)
-    x2 = x.clone()
-    x2[0] += 1.0
-    out2 = net(x2, t, cond)
-    torch.testing.assert_close(out2[1:], out[1:])
-    assert (out2[0] - out[0]).abs().max() > 1e-4
 
 
 def test_attention_matches_scaled_dot_product_attention():
@@ -161,17 +143,7 @@ def test_parameter_counts():
     assert len(paper.blocks) == 6 and paper.blocks[0].num_heads == 12
 
 
-def test_bad_shapes_and_arguments():
-    net = make_net()
-    x, t, cond = inputs()
-    with pytest.raises(ValueError, match=r"noisy_action must have shape \[B, 112\], got \(5, 111\)"):
-        net(x[:, :-1], t, cond)
-    with pytest.raises(ValueError, match=r"noisy_action must have shape \[B, 112\], got \(5, 16, 7\)"):
-        net(x.reshape(5, HORIZON, ACT), t, cond)
-    with pytest.raises(ValueError, match=r"t must hold one time per sample \(5\)"):
-        net(x, t[:4], cond)
-    with pytest.raises(ValueError, match=r"condition must have shape \[5, 10\], got None"):
-        net(x, t, None)
+def test_bad_arguments():
     with pytest.raises(ValueError, match="divisible by num_heads"):
         DiT1dDenoiser(ACT, HORIZON, 10, d_model=64, num_heads=5)
     with pytest.raises(ValueError, match="horizon must be >= 1"):

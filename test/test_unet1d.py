@@ -1,5 +1,6 @@
-"""ConditionalUnet1d (Diffusion Policy's temporal UNet): shapes, architecture and parameter counts in closed
-form, FiLM and time conditioning, gradients, second and third derivatives (the contraction term), registry
+"""ConditionalUnet1d (Diffusion Policy's temporal UNet) beyond the denoiser contract (test_denoisers.py):
+architecture and parameter counts in closed form, FiLM and time conditioning, second and third derivatives
+(the contraction term), registry
 and errors; the actor and DBCLoss on action chunks [B, 16, 7] with an observation history [B, 2, 9]."""
 
 import pytest
@@ -60,16 +61,12 @@ def unet_param_count(a, c, dims, k, e):
 
 # --- the network -------------------------------------------------------------------------------------
 
+# shapes, dtypes, independent samples, gradients and input checks: the contract in test_denoisers.py
+
 @pytest.mark.parametrize("cond_dim", [0, 10])
-def test_output_shape_and_dtype(cond_dim):
+def test_no_zero_start(cond_dim):
     net = make_net(cond_dim)
-    x, t, cond = inputs(cond_dim=cond_dim)
-    out = net(x, t, cond)
-    assert out.shape == (5, D) and out.dtype == torch.float32 and torch.isfinite(out).all()
-    assert out.abs().max() > 0  # no zero start: an untrained UNet predicts something
-    torch.testing.assert_close(net(x, t.unsqueeze(-1), cond), out)  # t as [B, 1] means the same
-    net = net.double()
-    assert net(x.double(), t.double(), None if cond is None else cond.double()).dtype == torch.float64
+    assert net(*inputs(cond_dim=cond_dim)).abs().max() > 0  # an untrained UNet predicts something
 
 
 def test_levels_halve_and_restore_the_horizon():
@@ -97,37 +94,13 @@ def test_film_condition_and_time_change_the_output():
     net = make_net()
     x, t, cond = inputs()
     out = net(x, t, cond)
-    assert (net(x, t, cond + 0.5) - out).abs().max() > 1e-3
     assert (net(x, t, torch.roll(cond, 1, dims=-1)) - out).abs().max() > 1e-3
-    assert (net(x, t * 0.5, cond) - out).abs().max() > 1e-3
-    assert (net(x + 0.5, t, cond) - out).abs().max() > 1e-3
     # an unconditional UNet is still modulated by the time alone
     net0 = make_net(0)
     assert (net0(x, t * 0.5) - net0(x, t)).abs().max() > 1e-3
     # the convolutions see time order: reversing the chunk does not just reverse the output
     rev = x.reshape(5, HORIZON, ACT).flip(1).reshape(5, D)
     assert (net(rev, t, cond).reshape(5, HORIZON, ACT).flip(1).reshape(5, D) - out).abs().max() > 1e-3
-
-
-def test_samples_are_independent():
-    # GroupNorm's statistics are per sample: sample i of the output depends on sample i of the input only
-    net = make_net()
-    x, t, cond = inputs()
-    out = net(x, t, cond)
-    x2 = x.clone()
-    x2[0] += 1.0
-    out2 = net(x2, t, cond)
-    torch.testing.assert_close(out2[1:], out[1:])
-    assert (out2[0] - out[0]).abs().max() > 1e-4
-
-
-def test_gradients_reach_every_parameter():
-    net = make_net()
-    x, t, cond = inputs(batch=8)
-    target = torch.randn(8, D, generator=torch.Generator().manual_seed(3))
-    (net(x, t, cond) - target).pow(2).mean().backward()
-    for name, p in net.named_parameters():
-        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
 
 
 def test_parameter_counts():
@@ -228,15 +201,7 @@ def test_registry_and_make_denoiser():
         make_denoiser("unet", ACT, 10, action_shape=(ACT,), **SMALL)
 
 
-def test_bad_shapes_and_arguments():
-    net = make_net()
-    x, t, cond = inputs()
-    with pytest.raises(ValueError, match=r"noisy_action must have shape \[B, 112\], got \(5, 16, 7\)"):
-        net(x.reshape(5, HORIZON, ACT), t, cond)
-    with pytest.raises(ValueError, match=r"t must hold one time per sample \(5\)"):
-        net(x, t[:4], cond)
-    with pytest.raises(ValueError, match=r"condition must have shape \[5, 10\], got None"):
-        net(x, t, None)
+def test_bad_arguments():
     with pytest.raises(ValueError, match=r"horizon 10 does not fit down_dims \(256, 512, 1024\).*multiple of 4"):
         ConditionalUnet1d(ACT, 10, 46, **UNET_PRESETS["paper"])
     with pytest.raises(ValueError, match=r"horizon 12 does not fit down_dims \(8, 8, 8, 8\).*multiple of 8"):
