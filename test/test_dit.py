@@ -1,6 +1,6 @@
 """DiT1dDenoiser beyond the denoiser contract (test_denoisers.py): adaLN-Zero start, positions, attention,
-gradients after the zero start, sizes, registry; the actor and DBCLoss on
-action chunks [B, 16, 7] with image observations (matrix-free contraction term), and EMA."""
+gradients after the zero start, sizes, registry; the actor and DBCLoss on action chunks [B, 16, 7] with
+image observations (matrix-free contraction term), and EMA."""
 
 import pytest
 import torch

@@ -1,7 +1,6 @@
 """ConditionalUnet1d (Diffusion Policy's temporal UNet) beyond the denoiser contract (test_denoisers.py):
 architecture and parameter counts in closed form, FiLM and time conditioning, second and third derivatives
-(the contraction term), registry
-and errors; the actor and DBCLoss on action chunks [B, 16, 7] with an observation history [B, 2, 9]."""
+(the contraction term), registry and errors; the actor and DBCLoss on action chunks [B, 16, 7] with an observation history [B, 2, 9]."""
 
 import pytest
 import torch
