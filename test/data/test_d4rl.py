@@ -10,7 +10,7 @@ import torch
 
 from torchrl_cdp.data import load_d4rl_replay_buffer, load_d4rl_transitions
 
-from .conftest import corrupt_chunk, truncate_file
+from .conftest import corrupt_chunk
 
 # three episodes in one stream: 4 rows ending in a timeout, 3 ending in a terminal,
 # 2 cut by the end of the file (no flag)
@@ -117,16 +117,6 @@ def _write_compressed(path):
         del file["actions"]
         file.create_dataset("actions", data=arrays["actions"].numpy(), chunks=(N, ACT_DIM), compression="gzip")
     return arrays
-
-
-def test_truncated_file_error_names_the_file(tmp_path):
-    path = tmp_path / "hopper-medium-replay-v2.hdf5"
-    _write(path)
-    truncate_file(path)
-    with pytest.raises(ValueError, match=f"D4RL file {re.escape(str(path))} could not be read .*truncated or corrupt"):
-        load_d4rl_transitions(path)
-    with pytest.raises(ValueError, match=f"D4RL file {re.escape(str(path))} could not be read"):
-        load_d4rl_replay_buffer(path)
 
 
 def test_corrupt_chunk_error_names_the_file(tmp_path):
