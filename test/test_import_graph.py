@@ -6,6 +6,7 @@ import, an import inside a function) still shows up.
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -74,6 +75,7 @@ def _ancestors(name: str) -> list[str]:
     return [".".join(parts[:i]) for i in range(1, len(parts))]
 
 
+@functools.lru_cache(maxsize=None)  # read-only: the tests share one reading of the sources
 def import_graph(top_level_only: bool) -> dict[str, set[str]]:
     """Module -> the package modules its import executes: the imported module and the parent
     packages that importing it runs (all but the importer's own, which are already running)."""
@@ -122,6 +124,7 @@ def _layer(module: str) -> str:
     return ".".join(module.split(".")[:2])
 
 
+@functools.lru_cache(maxsize=None)
 def layer_graph() -> dict[str, set[str]]:
     """Subpackage -> subpackages it imports, counting imports inside functions too. The root
     ``torchrl_cdp/__init__.py`` re-exports the public API from above every layer, so it is left out."""
@@ -157,20 +160,46 @@ def test_subpackages_import_each_other_without_cycles():
     assert find_cycle(layer_graph()) is None
 
 
-@pytest.mark.parametrize("lower, upper", [
-    ("torchrl_cdp.data", "torchrl_cdp.envs"),
-    ("torchrl_cdp.data", "torchrl_cdp.experts"),
-    ("torchrl_cdp.envs", "torchrl_cdp.experts"),
-    ("torchrl_cdp.nn", "torchrl_cdp.modules"),
-    ("torchrl_cdp.diffusion", "torchrl_cdp.modules"),
-])
-def test_lower_layer_imports_nothing_above(lower, upper):
-    graph = import_graph(top_level_only=False)
-    offenders = sorted(
+#: the torchrl_cdp layers each layer may import (docs/design.md, "Layers and what each may import")
+ALLOWED = {
+    "torchrl_cdp.diffusion": set(),
+    "torchrl_cdp.nn": set(),
+    "torchrl_cdp.contraction": {"torchrl_cdp.diffusion"},
+    "torchrl_cdp.modules": {"torchrl_cdp.diffusion", "torchrl_cdp.nn"},
+    "torchrl_cdp.objectives": {"torchrl_cdp.contraction"},
+    "torchrl_cdp.data": set(),
+    "torchrl_cdp.envs": {"torchrl_cdp.data"},
+    "torchrl_cdp.experts": {"torchrl_cdp.data", "torchrl_cdp.envs"},
+    "torchrl_cdp.checkpoint": set(),
+    "torchrl_cdp.training": set(),
+    "torchrl_cdp.export": {"torchrl_cdp.checkpoint", "torchrl_cdp.data", "torchrl_cdp.diffusion",
+                           "torchrl_cdp.modules", "torchrl_cdp.nn"},
+    "torchrl_cdp.serve": {"torchrl_cdp.checkpoint", "torchrl_cdp.export"},
+    "torchrl_cdp.toy": {"torchrl_cdp.contraction", "torchrl_cdp.modules", "torchrl_cdp.objectives"},
+}
+
+
+def _offenders(lower: str, upper: str) -> list[str]:
+    """``module -> target`` edges from layer ``lower`` into layer ``upper``, imports in functions included."""
+    return sorted(
         f"{module} -> {target}"
-        for module, targets in graph.items()
+        for module, targets in import_graph(top_level_only=False).items()
         if _layer(module) == lower
         for target in targets
         if _layer(target) == upper
     )
-    assert offenders == []
+
+
+def test_every_layer_has_its_rule():
+    assert set(layer_graph()) == set(ALLOWED)
+
+
+@pytest.mark.parametrize("layer", sorted(ALLOWED))
+def test_layer_imports_only_what_it_may(layer):
+    extra = layer_graph()[layer] - ALLOWED[layer]
+    assert not extra, {upper: _offenders(layer, upper) for upper in sorted(extra)}
+
+
+@pytest.mark.parametrize("upper", ["torchrl_cdp.envs", "torchrl_cdp.experts"])
+def test_data_imports_nothing_from_envs_or_experts(upper):
+    assert _offenders("torchrl_cdp.data", upper) == []
