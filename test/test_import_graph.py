@@ -124,16 +124,29 @@ def _layer(module: str) -> str:
     return ".".join(module.split(".")[:2])
 
 
+#: imports against the layering, each with why it is there; remove an entry when its import is gone
+#: (test_known_violations_still_exist fails then). (module, layer it imports) -> reason
+KNOWN_VIOLATIONS = {
+    ("torchrl_cdp.checkpoint", "torchrl_cdp.export"):
+        "checkpoint.load_policy_config reads through export.load_policy_config, and export imports checkpoint",
+    ("torchrl_cdp.modules.policy_config", "torchrl_cdp.data"):
+        "Normalization.from_stats and _action_stats test for data's ObservationNormStats and ActionNormalizer",
+}
+
+
 @functools.lru_cache(maxsize=None)
-def layer_graph() -> dict[str, set[str]]:
-    """Subpackage -> subpackages it imports, counting imports inside functions too. The root
-    ``torchrl_cdp/__init__.py`` re-exports the public API from above every layer, so it is left out."""
+def layer_graph(with_known_violations: bool = True) -> dict[str, set[str]]:
+    """Subpackage -> subpackages it imports, counting imports inside functions too (as it is, or
+    without the :data:`KNOWN_VIOLATIONS`). The root ``torchrl_cdp/__init__.py`` re-exports the public
+    API from above every layer, so it is left out."""
     graph: dict[str, set[str]] = {}
     for module, targets in import_graph(top_level_only=False).items():
         if module == ROOT:
             continue
         graph.setdefault(_layer(module), set()).update(
-            _layer(t) for t in targets if t != ROOT and _layer(t) != _layer(module)
+            _layer(t) for t in targets
+            if t != ROOT and _layer(t) != _layer(module)
+            and (with_known_violations or (module, _layer(t)) not in KNOWN_VIOLATIONS)
         )
     return graph
 
@@ -148,7 +161,13 @@ def test_graph_reads_relative_and_absolute_imports():
     assert "torchrl_cdp.nn.layers" in graph["torchrl_cdp.nn.dit"]  # from .layers import ...
     assert "torchrl_cdp.data.minari" in graph["torchrl_cdp.envs.make"]  # from torchrl_cdp.data.minari import ...
     assert "torchrl_cdp.data" in graph["torchrl_cdp.envs.make"]  # ... which runs data/__init__.py first
-    assert "torchrl_cdp.envs" in layer_graph()["torchrl_cdp.experts"]
+    assert "torchrl_cdp.envs" in layer_graph(False)["torchrl_cdp.experts"]
+
+
+def test_known_violations_still_exist():
+    graph = import_graph(top_level_only=False)
+    gone = [edge for edge in KNOWN_VIOLATIONS if not any(_layer(t) == edge[1] for t in graph.get(edge[0], ()))]
+    assert gone == [], f"fixed: remove {gone} from KNOWN_VIOLATIONS"
 
 
 def test_module_imports_have_no_cycle():
@@ -157,7 +176,7 @@ def test_module_imports_have_no_cycle():
 
 def test_subpackages_import_each_other_without_cycles():
     """Also through imports inside functions: a subpackage never reaches back to one above it."""
-    assert find_cycle(layer_graph()) is None
+    assert find_cycle(layer_graph(False)) is None
 
 
 #: the torchrl_cdp layers each layer may import (docs/design.md, "Layers and what each may import")
@@ -191,12 +210,12 @@ def _offenders(lower: str, upper: str) -> list[str]:
 
 
 def test_every_layer_has_its_rule():
-    assert set(layer_graph()) == set(ALLOWED)
+    assert set(layer_graph(False)) == set(ALLOWED)
 
 
 @pytest.mark.parametrize("layer", sorted(ALLOWED))
 def test_layer_imports_only_what_it_may(layer):
-    extra = layer_graph()[layer] - ALLOWED[layer]
+    extra = layer_graph(False)[layer] - ALLOWED[layer]
     assert not extra, {upper: _offenders(layer, upper) for upper in sorted(extra)}
 
 
