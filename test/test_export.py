@@ -15,11 +15,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_cdp import EMA, ContractiveDiffusionActor
 from torchrl_cdp import export as export_module
-from torchrl_cdp.checkpoint import CheckpointError, load_checkpoint, load_policy_config, save_checkpoint
+from torchrl_cdp.checkpoint import CheckpointError, load_checkpoint, load_policy_entry, save_checkpoint
 from torchrl_cdp.data import ActionNormalizer, ObservationNormStats
 from torchrl_cdp.diffusion.schedules import CosineVPSchedule
 from torchrl_cdp.export import (CONFIG_NAME, MODEL_NAME, NORMALIZATION_NAME, POLICY_FORMAT_VERSION, DeployedPolicy,
-                                PolicyFileError, export_policy, load_policy)
+                                PolicyFileError, export_policy, load_policy, load_policy_config,
+                                policy_entry)
 from torchrl_cdp.modules.gmm import GaussianMixtureActor, make_gmm_actor
 from torchrl_cdp.modules.policy_config import (DiffusionPolicyConfig, GMMPolicyConfig, MLPEncoderConfig, Normalization,
                                                ObservationEncoderConfig, PolicyConfigError, PolicyLimits, build_actor,
@@ -119,7 +120,7 @@ def test_round_trip_every_actor_kind(tmp_path, kind, layout):
     config = dataclasses.replace(KINDS[kind], normalization=_normalization(KINDS[kind]))
     before = DeployedPolicy(actor, normalization=config.normalization)
     if layout == "checkpoint":
-        path = save_checkpoint(tmp_path / "ckpt.pt", {"step": 1}, policy=before)
+        path = save_checkpoint(tmp_path / "ckpt.pt", {"step": 1}, policy=policy_entry(before))
         assert load_policy_config(path) == before.config
     else:
         path = export_policy(before, tmp_path / ("p.safetensors" if layout == "file" else "pretrained"))
@@ -585,12 +586,13 @@ def test_bad_files(exported, tmp_path):
     checkpoint = save_checkpoint(tmp_path / "ckpt.pt", {"w": torch.zeros(2)})
     with pytest.raises(PolicyFileError, match="training checkpoint.*without a policy.*export_policy"):
         load_policy(checkpoint)
-    assert load_policy_config(checkpoint) is None
+    assert load_policy_entry(checkpoint) is None
 
 
 def test_checkpoint_carries_the_policy_and_its_state_is_unchanged(tmp_path):
     actor = _actor("unet")
-    path = save_checkpoint(tmp_path / "ckpt.pt", {"step": 3, "w": torch.ones(2)}, policy=EMA(actor))
+    path = save_checkpoint(tmp_path / "ckpt.pt", {"step": 3, "w": torch.ones(2)},
+                           policy=policy_entry(EMA(actor)))
     assert load_checkpoint(path)["step"] == 3  # the training state reads as before
     assert load_policy_config(path) == actor.config
     rebuilt = build_actor(load_policy_config(path))  # a run rebuilds its actor from the checkpoint's config

@@ -126,12 +126,7 @@ def _layer(module: str) -> str:
 
 #: imports against the layering, each with why it is there; remove an entry when its import is gone
 #: (test_known_violations_still_exist fails then). (module, layer it imports) -> reason
-KNOWN_VIOLATIONS = {
-    ("torchrl_cdp.checkpoint", "torchrl_cdp.export"):
-        "checkpoint.load_policy_config reads through export.load_policy_config, and export imports checkpoint",
-    ("torchrl_cdp.modules.policy_config", "torchrl_cdp.data"):
-        "Normalization.from_stats and _action_stats test for data's ObservationNormStats and ActionNormalizer",
-}
+KNOWN_VIOLATIONS: dict = {}
 
 
 @functools.lru_cache(maxsize=None)

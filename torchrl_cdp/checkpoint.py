@@ -53,7 +53,7 @@ __all__ = [
     "RunningSums",
     "get_rng_state",
     "load_checkpoint",
-    "load_policy_config",
+    "load_policy_entry",
     "load_state_into",
     "save_checkpoint",
     "set_rng_state",
@@ -80,11 +80,13 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], *, policy: A
             :func:`get_rng_state`.
 
     Keyword Args:
-        policy: the policy to deploy from this checkpoint (a ``ContractiveDiffusionActor`` or a
-            BC-GMM actor, an ``EMA`` of one, a ``DeployedPolicy``): its description
-            (:mod:`torchrl_cdp.modules.policy_config`, with its normalisation statistics) and weights
-            are stored beside ``state``, so that ``torchrl_cdp.export.load_policy(path)`` rebuilds it
-            and :func:`load_policy_config` reads its description.
+        policy: the policy to deploy from this checkpoint, as ``torchrl_cdp.export.policy_entry(p)`` of
+            a ``ContractiveDiffusionActor``, a BC-GMM actor, an ``EMA`` of one or a ``DeployedPolicy``:
+            its description (:mod:`torchrl_cdp.modules.policy_config`, with its normalisation
+            statistics) and weights are stored beside ``state``, so that
+            ``torchrl_cdp.export.load_policy(path)`` rebuilds it and
+            ``torchrl_cdp.export.load_policy_config(path)`` reads its description. (This module sits
+            below ``export`` and stores the entry as given.)
 
     Raises:
         CheckpointError: ``state`` holds an object that weights-only loading refuses
@@ -107,9 +109,10 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any], *, policy: A
         "state": state,
     }
     if policy is not None:
-        from .export import policy_entry  # export builds on this module
-
-        payload["policy"] = policy_entry(policy)
+        if not (isinstance(policy, dict) and {"document", "state_dict"} <= set(policy)):
+            raise CheckpointError(f"cannot save {path}: policy must be torchrl_cdp.export.policy_entry(actor) (a dict "
+                                  f"with 'document' and 'state_dict'), got {type(policy).__name__}")
+        payload["policy"] = policy
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         with open(tmp, "xb") as file:
@@ -157,21 +160,11 @@ def load_checkpoint(
     return _load_payload(path, map_location, mmap=mmap)["state"]
 
 
-def load_policy_config(path: str | os.PathLike):
-    """The policy description saved with ``save_checkpoint(..., policy=...)``
-    (a :class:`~torchrl_cdp.modules.policy_config.DiffusionPolicyConfig` or
-    :class:`~torchrl_cdp.modules.policy_config.GMMPolicyConfig`, validated), or ``None`` when the
-    checkpoint carries no policy; rebuild the actor with
-    :func:`~torchrl_cdp.modules.policy_config.build_actor`."""
-    from .export import PolicyFileError, load_policy_config as _read
-
-    payload = _load_payload(path, "cpu", mmap=True)
-    if payload.get("policy") is None:
-        return None
-    try:
-        return _read(path)
-    except PolicyFileError as err:
-        raise CheckpointError(str(err)) from None
+def load_policy_entry(path: str | os.PathLike) -> dict | None:
+    """The policy entry saved with ``save_checkpoint(..., policy=...)`` as stored (``None`` without one);
+    ``torchrl_cdp.export.load_policy_config(path)`` validates it and ``load_policy(path)`` rebuilds
+    the policy."""
+    return _load_payload(path, "cpu", mmap=True).get("policy")
 
 
 def _load_payload(path: str | os.PathLike, map_location: str | torch.device | None = "cpu", *,

@@ -205,22 +205,21 @@ class Normalization:
         """From an :class:`~torchrl_cdp.data.ObservationNormStats` (or ``{key: stats}``) and an
         :class:`~torchrl_cdp.data.ActionNormalizer`, a ``(low, high)`` pair, a ``{"low", "high"}``
         dict or a bounded spec of the raw action space."""
-        from ..data.transforms import ObservationNormStats
-
         observation = {}
         if obs_stats is not None:
             items = obs_stats.items() if isinstance(obs_stats, Mapping) and not {"mean", "std"} <= set(obs_stats) \
                 else [(obs_key, obs_stats)]
             for key, stats in items:
-                if isinstance(stats, Mapping):
-                    stats = ObservationNormStats.from_state_dict(stats)
-                if not isinstance(stats, ObservationNormStats):
-                    raise PolicyConfigError(f"obs_stats must be an ObservationNormStats or its state_dict, got "
-                                            f"{type(stats).__name__}")
-                mean = stats.mean.detach().to(torch.float32).cpu()
+                # an ObservationNormStats (duck-typed: modules sits below data) or its state_dict
+                fields = ({k: stats.get(k) for k in ("mean", "std", "eps")} if isinstance(stats, Mapping)
+                          else {k: getattr(stats, k, None) for k in ("mean", "std", "eps")})
+                if any(not isinstance(fields[k], torch.Tensor) for k in ("mean", "std")) or fields["eps"] is None:
+                    raise PolicyConfigError(f"obs_stats must be an ObservationNormStats or its state_dict (tensors "
+                                            f"mean and std, a number eps), got {type(stats).__name__}")
+                mean = fields["mean"].detach().to(torch.float32).cpu()
                 observation[key] = ObservationStats(shape=list(mean.shape) or [1], mean=mean.reshape(-1).tolist(),
-                                                    std=stats.std.detach().to(torch.float32).reshape(-1).tolist(),
-                                                    eps=float(stats.eps))
+                                                    std=fields["std"].detach().to(torch.float32).reshape(-1).tolist(),
+                                                    eps=float(fields["eps"]))
         return cls(observation=observation, action=None if action is None else _action_stats(action))
 
     def to_dict(self) -> dict:
@@ -267,12 +266,10 @@ class Normalization:
 def _action_stats(action) -> ActionStats:
     from torchrl.data import Bounded
 
-    from ..data.robomimic import ActionNormalizer
-
     min_range = None
     if isinstance(action, ActionStats):
         return action
-    if isinstance(action, ActionNormalizer):
+    if all(hasattr(action, k) for k in ("low", "high", "min_range", "normalize")):  # data.ActionNormalizer
         low, high, min_range = action.low, action.high, float(action.min_range)
     elif isinstance(action, Bounded):
         low, high = action.space.low, action.space.high
