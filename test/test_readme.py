@@ -27,3 +27,18 @@ def test_readme_commands_point_at_real_files():
     root = README.parent
     for path in re.findall(r"(examples/[\w/]+\.py|\.ci/\w+|benchmarks/[\w/]+\.py)", text):
         assert (root / path).exists(), f"README names {path}, which does not exist"
+
+
+def test_readme_and_docs_links_resolve():
+    """Every relative link of the README and of docs/*.md names a file in the repository."""
+    root = README.parent
+    pages = [README, *sorted((root / "docs").glob("*.md"))]
+    missing = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+            if re.match(r"[a-z]+://|#|mailto:", target):
+                continue
+            path = (page.parent / target.split("#")[0]).resolve()
+            if not path.exists():
+                missing.append(f"{page.relative_to(root)} -> {target}")
+    assert not missing, f"links to files that do not exist: {missing}"
