@@ -21,6 +21,7 @@ Example:
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from typing import Callable
 
@@ -84,13 +85,28 @@ def clipped(x0_fn: X0Fn, low: torch.Tensor | float | None, high: torch.Tensor | 
     return fn
 
 
+#: grids whose values passed :func:`_check_grid`: ``id -> (weak reference, version counter)``
+_CHECKED_GRIDS: dict = {}
+
+
 def _check_grid(ts: torch.Tensor) -> None:
-    """ValueError unless ``ts`` is a 1-D grid of at least 2 times, strictly decreasing, ending above 0
-    (the values are checked on CPU grids only: on an accelerator the check would wait for the device)."""
+    """ValueError unless ``ts`` is a 1-D grid of at least 2 times, strictly decreasing, ending above 0.
+
+    The values are checked once per grid tensor (and again after an in-place change of it): the
+    check reads them on the host (``.item()``), which waits for an accelerator and breaks a
+    ``torch.compile`` graph, and the actor reuses one cached grid for every call. They are checked on
+    CPU grids only, and not while compiling."""
     if ts.ndim != 1 or ts.shape[0] < 2:
         raise ValueError(f"ts must be a 1-D time grid of at least 2 times (one solver step), got shape {tuple(ts.shape)}")
-    if ts.device.type == "cpu" and not bool(((ts[1:] < ts[:-1]).all() & (ts[-1] > 0)).item()):
+    if ts.device.type != "cpu" or torch.compiler.is_compiling():
+        return
+    key = id(ts)
+    seen = _CHECKED_GRIDS.get(key)
+    if seen is not None and seen[0]() is ts and seen[1] == ts._version:
+        return
+    if not bool(((ts[1:] < ts[:-1]).all() & (ts[-1] > 0)).item()):
         raise ValueError(f"ts must decrease strictly from t_max to a t_end > 0 (VPSchedule.time_grid), got {ts.tolist()}")
+    _CHECKED_GRIDS[key] = (weakref.ref(ts, lambda _ref, key=key: _CHECKED_GRIDS.pop(key, None)), ts._version)
 
 
 def _full(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -3,8 +3,14 @@
 PyTorch 2.13's CPU ``aten::mish`` and ``aten::mish_backward`` are not vectorised: in EDP's networks
 (3 x 256 Mish layers, batch 256) they took 43% of a training iteration on this project's CPU
 (``benchmarks/bench_edp.py``, profile in benchmarks/README.md). :func:`mish` computes the same
-function from vectorised primitives (``exp``, ``log1p``, ``tanh``), and autograd differentiates it
-twice, as the contraction term needs.
+function with a single ``exp`` per element in the forward pass and one in the backward pass:
+
+    tanh(softplus(x)) = tanh(log(1 + e^x)) = n / (n + 2),   n = e^x (e^x + 2)
+
+and the derivative ``mish'(x) = f + x f'`` with ``f = n / (n + 2)`` and ``f' = 4 e^x (e^x + 1) / (n + 2)^2``.
+Its backward and forward-mode rules are written with differentiable PyTorch ops on the saved input,
+so autograd differentiates it twice (the contraction term's double backward) and ``torch.func``
+(``vmap``, ``jvp``, ``vjp``) composes with it.
 """
 from __future__ import annotations
 
@@ -13,9 +19,57 @@ from torch import nn
 
 __all__ = ["mish", "Mish"]
 
-#: above this ``tanh(softplus(x)) == 1`` in float32 (1 - 2e-17); clamping keeps ``exp`` finite so
-#: the backward pass never computes ``0 * inf``
+#: above this ``n / (n + 2) == 1`` in float32 and float64 (1 - 8.5e-18); clamping keeps ``exp`` finite,
+#: so ``n`` never overflows (``e^40`` would) and the backward pass never computes ``0 * inf``
 _SATURATION = 20.0
+
+
+def _derivative(x: torch.Tensor) -> torch.Tensor:
+    """``mish'(x) = f + x f'`` with ``f = n / (n + 2) = 1 - 2 / (n + 2)`` and ``f' = 4 e (e + 1) / (n + 2)^2``,
+    ``e = exp(min(x, 20))``, ``n = e (e + 2)``; differentiable (double backward, nested ``jvp``)."""
+    e = torch.exp(x.clamp(max=_SATURATION))
+    r = 1 / (e * (e + 2) + 2)
+    return (1 - 2 * r) + x * (4 * e * (e + 1)) * (r * r)
+
+
+def _derivative_no_grad(x: torch.Tensor) -> torch.Tensor:
+    """:func:`_derivative` with in-place ops on its own temporaries (less memory traffic), for a
+    backward pass that needs no graph."""
+    e = x.clamp(max=_SATURATION).exp_()
+    r = (e + 2).mul_(e).add_(2).reciprocal_()  # 1 / (n + 2)
+    x_df = (e + 1).mul_(e).mul_(4).mul_(r).mul_(r).mul_(x)  # x f'
+    return r.mul_(-2).add_(1).add_(x_df)  # f + x f'
+
+
+class _MishFunction(torch.autograd.Function):
+    """``x * n / (n + 2)``; backward and JVP from the saved input (twice differentiable)."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(x):
+        # runs without a graph: in-place ops on its own temporaries
+        e = x.clamp(max=_SATURATION).exp_()
+        n = (e + 2).mul_(e)
+        return n.div_(n + 2).mul_(x)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        (x,) = inputs
+        ctx.save_for_backward(x)
+        ctx.save_for_forward(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        # a backward with create_graph (the contraction term's Jacobian) keeps the differentiable form
+        derivative = _derivative(x) if torch.is_grad_enabled() else _derivative_no_grad(x)
+        return grad * derivative
+
+    @staticmethod
+    def jvp(ctx, tangent):
+        (x,) = ctx.saved_tensors
+        return tangent * _derivative(x)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -27,7 +81,7 @@ def mish(x: torch.Tensor) -> torch.Tensor:
         >>> bool(torch.allclose(mish(x), torch.nn.functional.mish(x), atol=1e-6))
         True
     """
-    return x * torch.tanh(torch.log1p(torch.exp(x.clamp(max=_SATURATION))))
+    return _MishFunction.apply(x)
 
 
 class Mish(nn.Module):
