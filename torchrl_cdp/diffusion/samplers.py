@@ -92,7 +92,8 @@ _CHECKED_GRIDS: dict = {}
 def _check_grid(ts: torch.Tensor) -> None:
     """ValueError unless ``ts`` is a 1-D grid of at least 2 times, strictly decreasing, ending above 0.
 
-    The values are checked once per grid tensor (and again after an in-place change of it): the
+    The values are checked once per grid tensor (and again after an in-place change of it, except
+    for an inference tensor, which keeps no version counter): the
     check reads them on the host (``.item()``), which waits for an accelerator and breaks a
     ``torch.compile`` graph, and the actor reuses one cached grid for every call. They are checked on
     CPU grids only, and not while compiling."""
@@ -101,12 +102,13 @@ def _check_grid(ts: torch.Tensor) -> None:
     if ts.device.type != "cpu" or torch.compiler.is_compiling():
         return
     key = id(ts)
+    version = None if ts.is_inference() else ts._version  # inference tensors keep no version counter
     seen = _CHECKED_GRIDS.get(key)
-    if seen is not None and seen[0]() is ts and seen[1] == ts._version:
+    if seen is not None and seen[0]() is ts and seen[1] == version:
         return
     if not bool(((ts[1:] < ts[:-1]).all() & (ts[-1] > 0)).item()):
         raise ValueError(f"ts must decrease strictly from t_max to a t_end > 0 (VPSchedule.time_grid), got {ts.tolist()}")
-    _CHECKED_GRIDS[key] = (weakref.ref(ts, lambda _ref, key=key: _CHECKED_GRIDS.pop(key, None)), ts._version)
+    _CHECKED_GRIDS[key] = (weakref.ref(ts, lambda _ref, key=key: _CHECKED_GRIDS.pop(key, None)), version)
 
 
 def _full(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -68,6 +68,48 @@ class QValueMLP(nn.Module):
         obs = observation.expand(*action.shape[:-1], self.obs_dim)
         return self.mlp(torch.cat([obs, action], -1))
 
+    def forward_ensemble(self, params: TensorDictBase, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``[E, *batch, 1]``: every member of an ensemble of this network at the same inputs.
+
+        ``params`` holds this module's parameters with a leading ensemble dimension ``E`` (keys
+        ``("mlp", "0", "weight")``, ...; the ``"module"`` entry of a loss's ``qvalue_network_params``).
+        Equal to calling the module once per member (up to float rounding), without ``vmap`` or
+        parameter swaps: the first layer of all members is one matrix product on the shared input,
+        the others batched matrix products, LayerNorm and Mish one call each for the whole ensemble.
+        """
+        n = len(self.action_shape)
+        if tuple(action.shape[action.ndim - n:]) != self.action_shape:
+            raise ValueError(f"action must end with shape {self.action_shape}, got {tuple(action.shape)}")
+        if observation.shape[-1:] != (self.obs_dim,):
+            raise ValueError(f"observation must end with shape ({self.obs_dim},), got {tuple(observation.shape)}")
+        batch = action.shape[: action.ndim - n]
+        action = action.reshape(-1, self.action_numel)
+        obs = observation.expand(*batch, self.obs_dim).reshape(-1, self.obs_dim)
+        h = torch.cat([obs, action], -1)  # [N, in], shared by every member
+        members = None
+        for i, layer in enumerate(self.mlp):
+            if isinstance(layer, nn.Linear):
+                weight, bias = params["mlp", str(i), "weight"], params["mlp", str(i), "bias"]
+                if members is None:  # all members' first layers in one product: [N, E * out]
+                    members, out = weight.shape[0], weight.shape[1]
+                    h = torch.addmm(bias.reshape(-1), h, weight.reshape(members * out, -1).t())
+                    h = h.reshape(-1, members, out).transpose(0, 1)  # [E, N, out]
+                else:
+                    h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+            elif isinstance(layer, nn.LayerNorm):
+                h = nn.functional.layer_norm(h, layer.normalized_shape, eps=layer.eps)
+                weight = params["mlp", str(i), "weight"].unsqueeze(1) if layer.weight is not None else None
+                bias = params["mlp", str(i), "bias"].unsqueeze(1) if layer.bias is not None else None
+                if weight is not None and bias is not None:
+                    h = torch.addcmul(bias, h, weight)
+                elif weight is not None:
+                    h = h * weight
+                elif bias is not None:
+                    h = h + bias
+            else:
+                h = layer(h)
+        return h.reshape(members, *batch, h.shape[-1])
+
 
 def make_qvalue_network(obs_dim: int, action_dim: int | Sequence[int], hidden_dim: int = 256, num_layers: int = 3, *,
                         in_keys: Sequence[NestedKey] = ("observation", "action"),
@@ -144,8 +186,14 @@ class QSelectionActor(TensorDictModuleBase):
             inputs[key] = value.expand(*batch, *value.shape[len(batch):])
         td = TensorDict(inputs, batch_size=batch)
         td.set(self.action_key, candidates)
+        module = getattr(self.qvalue_network, "module", None)
         if self.qvalue_params is None:
             values = self.qvalue_network(td).get(self.value_key).unsqueeze(0)
+        elif (isinstance(module, QValueMLP) and len(self.qvalue_network.in_keys) == 2
+              and self.qvalue_network.in_keys[1] == self.action_key):
+            # every member at once, without parameter swaps (equal up to float rounding)
+            values = module.forward_ensemble(self.qvalue_params.get("module"),
+                                             td.get(self.qvalue_network.in_keys[0]), candidates)
         else:
             members = []
             for params in self.qvalue_params.unbind(0):

@@ -25,6 +25,7 @@ from torchrl.objectives.utils import (
 from torchrl.objectives.value import ValueEstimatorBase
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
+from ..modules.q_selection import QValueMLP
 from .common import ContractionSettings, _check_finite, contraction_term, diffusion_loss
 
 __all__ = ["EDPLoss"]
@@ -332,6 +333,14 @@ class EDPLoss(LossModule):
         """``[E, *batch]`` values of every ensemble member at the observations of ``tensordict`` and ``action``."""
         n = len(self.actor_network.action_shape)
         batch = action.shape[: action.ndim - n]
+        ensemble_forward = self._ensemble_forward()
+        if ensemble_forward is not None:  # QValueMLP: all members at once, no vmap nor parameter swaps
+            obs_key = self._q_observation_keys()[0]
+            obs = tensordict.get(obs_key)
+            for _ in range(len(batch) - (obs.ndim - 1)):  # candidate actions: one observation for all
+                obs = obs.unsqueeze(-2)
+            out = ensemble_forward(params.get("module"), obs, action)
+            return out.squeeze(-1) if out.shape[-1:] == (1,) and out.ndim > len(batch) + 1 else out
         td = tensordict.select(*self._q_observation_keys(), strict=False)
         if td.batch_size != batch:  # candidate actions: repeat the observations along the extra dims
             extra = len(batch) - td.batch_dims
@@ -342,6 +351,18 @@ class EDPLoss(LossModule):
         td = td.expand(self.num_qvalue_nets, *td.batch_size)
         out = self._vmap_qvalue_network00(td, params).get(self.tensor_keys.state_action_value)
         return out.squeeze(-1) if out.shape[-1:] == (1,) and out.ndim > len(batch) + 1 else out
+
+    def _ensemble_forward(self):
+        """:meth:`QValueMLP.forward_ensemble <torchrl_cdp.modules.QValueMLP.forward_ensemble>` when the Q
+        network is a :func:`~torchrl_cdp.modules.make_qvalue_network` critic reading ``[observation,
+        action]`` (equal to the vmapped call up to float rounding, and cheaper: no vmap, no parameter
+        swaps); ``None`` otherwise, and with ``deactivate_vmap=True``."""
+        net = self.qvalue_network
+        module = getattr(net, "module", None)
+        if (self.deactivate_vmap or not isinstance(module, QValueMLP) or len(net.in_keys) != 2
+                or net.in_keys[1] != self.tensor_keys.action or len(net.out_keys) != 1):
+            return None
+        return module.forward_ensemble
 
     def _batched(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``tensordict`` with the batch size of its dataset actions (keyword calls arrive unbatched)."""

@@ -1,0 +1,418 @@
+"""One training step and sampling of this project against a raw-PyTorch floor and the authors' code,
+interleaved in one run, at 1 and 2 threads (issue 14, item 3). docs/benchmarks.md has the results.
+
+Groups of cases, each served by its own child process (so the authors' code runs in its own
+environment) and all timed round-robin, one call of every case of every group per round, the order
+reversed every other round: a change of machine load hits every case alike, and the ratios are ratios
+of medians.
+
+- ``project``: this checkout's EDP iteration and CDP iteration (``EDPLoss`` forward, one backward, fused
+  Adam, soft update; hopper sizes: observation 11, action 3, batch 256, DQL MLP 3 x 256, twin Q
+  3 x 256 LayerNorm + Mish, 15 DPM-Solver++(2M) target steps), the DBC step with and without the default
+  contraction term (Robomimic lift low-dim sizes: observation 2 x 19, action 7, batch 512, the residual
+  MLP of width 512), and ``actor.sample`` for one state and 10 states x 100 candidates (hopper sizes).
+- ``floor``: the same in raw PyTorch (``benchmarks/raw_floor.py``: same networks, same network calls).
+- ``baseline`` (``--baseline-src PATH``): the project's cases from another checkout (e.g. before a change).
+- ``authors`` (``--authors-python``, ``--authors-src``, or ``CDP_AUTHORS_PYTHON`` / ``CDP_AUTHORS_SRC``):
+  the authors' code (``benchmarks/authors_worker.py``), skipped with a message when not given.
+
+``--section contraction`` times instead the contraction term's settings (batch sub-sampling, power
+iterations, estimator) against the plain DBC step at the D4RL (hopper) and Robomimic sizes.
+
+    python benchmarks/bench_step.py --out benchmarks/results_step.json \\
+        --authors-python /work/bench-authors/.venv/bin/python --authors-src /work/bench-authors/src
+    python benchmarks/bench_step.py --section contraction --out benchmarks/results_contraction.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+
+#: issue 14's targets (ratios at the same thread count)
+TARGETS = {"authors_over_project_iteration": 1.5, "project_over_floor_iteration": 1.05,
+           "authors_over_project_sampling": 2.0, "contraction_over_base": 1.25}
+
+HOPPER = dict(obs_dim=11, action_dim=3, batch=256)
+LIFT = dict(obs_shape=(2, 19), action_dim=7, batch=512)
+
+
+# --- the cases (run inside a worker) ----------------------------------------------------------------------
+
+def _edp_batch(torch, TensorDict, obs_dim, action_dim, batch, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({
+        "observation": torch.randn(batch, obs_dim, generator=g),
+        "action": torch.rand(batch, action_dim, generator=g) * 2 - 1,
+        "next": {"observation": torch.randn(batch, obs_dim, generator=g),
+                 "reward": torch.randn(batch, 1, generator=g),
+                 "done": torch.zeros(batch, 1, dtype=torch.bool),
+                 "terminated": torch.zeros(batch, 1, dtype=torch.bool)},
+    }, [batch])
+
+
+def project_edp(contraction: bool, seed: int = 0):
+    """The update of ``examples/offline_rl/edp_cdp.py`` (EDP, or CDP with the default term)."""
+    import torch
+    from tensordict import TensorDict
+    from torchrl.objectives import group_optimizers
+
+    from torchrl_cdp import ContractiveDiffusionActor
+    from torchrl_cdp.modules import make_qvalue_network
+    from torchrl_cdp.objectives import EDPLoss
+    try:
+        from torchrl_cdp.objectives.utils import SoftUpdate
+    except ImportError:  # a baseline checkout from before it
+        from torchrl.objectives import SoftUpdate
+
+    torch.manual_seed(seed)
+    o, a, b = HOPPER["obs_dim"], HOPPER["action_dim"], HOPPER["batch"]
+    actor = ContractiveDiffusionActor(a, o, num_steps=15, prediction="sample", action_low=-1.0, action_high=1.0,
+                                      denoiser_kwargs=dict(hidden_dim=256))
+    kwargs = dict(contraction_coef=0.1) if contraction else {}
+    loss = EDPLoss(actor, make_qvalue_network(o, a, hidden_dim=256), eta=1.0, contraction_time_fraction=0.1, **kwargs)
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    optimizer = group_optimizers(
+        torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=3e-4, fused=True),
+        torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=3e-4, fused=True))
+    batch = _edp_batch(torch, TensorDict, o, a, b, seed)
+
+    def fn():
+        out = loss(batch)
+        (out["loss_actor"] + out["loss_qvalue"]).backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        updater.step()
+
+    return fn
+
+
+def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "residual_mlp", seed: int = 0):
+    """``DBCLoss`` forward, backward, fused Adam (``contraction``: DBCLoss keyword arguments, or None)."""
+    import math
+
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_cdp import ContractiveDiffusionActor, DBCLoss
+
+    torch.manual_seed(seed)
+    obs_shape = size.get("obs_shape", (size.get("obs_dim"),))
+    actor = ContractiveDiffusionActor(size["action_dim"], obs_shape if len(obs_shape) > 1 else obs_shape[0],
+                                      denoiser_type=denoiser, action_low=-1.0, action_high=1.0)
+    loss = DBCLoss(actor, **(contraction or {}))
+    optim = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)
+    g = torch.Generator().manual_seed(seed)
+    batch = TensorDict({"observation": torch.randn(size["batch"], *obs_shape, generator=g),
+                        "action": torch.rand(size["batch"], size["action_dim"], generator=g) * 2 - 1},
+                       [size["batch"]])
+    assert math.prod(obs_shape) > 0
+
+    def fn():
+        out = loss(batch)
+        optim.zero_grad(set_to_none=True)
+        (out["loss_diffusion"] + out["loss_contraction"]).backward()
+        optim.step()
+
+    return fn
+
+
+def project_sample(states: int, candidates: int | None, seed: int = 0):
+    import torch
+
+    from torchrl_cdp import ContractiveDiffusionActor
+
+    torch.manual_seed(seed)
+    actor = ContractiveDiffusionActor(HOPPER["action_dim"], HOPPER["obs_dim"], num_steps=15, prediction="sample",
+                                      action_low=-1.0, action_high=1.0).eval()
+    obs = torch.randn(HOPPER["obs_dim"]) if states == 1 else torch.randn(states, HOPPER["obs_dim"])
+
+    def fn():
+        with torch.inference_mode():
+            return actor.sample(obs, num_samples=candidates)
+
+    return fn
+
+
+def floor_cases() -> dict:
+    sys.path.insert(0, HERE)
+    import raw_floor
+    from torchrl_cdp.objectives.common import ContractionSettings
+
+    o, a, b = HOPPER["obs_dim"], HOPPER["action_dim"], HOPPER["batch"]
+    edp_contraction = ContractionSettings(coef=0.1, time_fraction=0.1, num_solver_steps=15)
+    dbc_contraction = ContractionSettings(coef=1.0, num_solver_steps=15)
+    return {
+        "edp": raw_floor.edp_iteration(o, a, b),
+        "cdp": raw_floor.edp_iteration(o, a, b, contraction=edp_contraction),
+        "dbc": raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"]),
+        "dbc_contraction": raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"],
+                                              contraction=dbc_contraction),
+        "sample_1": raw_floor.sampler(o, a, 1, 1),
+        "sample_10x100": raw_floor.sampler(o, a, 10, 100),
+    }
+
+
+def project_cases() -> dict:
+    return {
+        "edp": project_edp(False),
+        "cdp": project_edp(True),
+        "dbc": project_dbc(None),
+        "dbc_contraction": project_dbc(dict(contraction_coef=1.0)),
+        "sample_1": project_sample(1, None),
+        "sample_10x100": project_sample(10, 100),
+    }
+
+
+#: settings of the contraction term tried against the base step (DBCLoss keyword arguments)
+CONTRACTION_SETTINGS = {
+    "default": {},
+    "batch 64": dict(contraction_batch_size=64),
+    "batch 32": dict(contraction_batch_size=32),
+    "batch 16": dict(contraction_batch_size=16),
+    "matrix_free": dict(contraction_estimator="matrix_free"),
+    "matrix_free, 1 power iteration": dict(contraction_estimator="matrix_free", num_power_iterations=1),
+    "matrix_free, 1 power iteration, batch 32": dict(contraction_estimator="matrix_free", num_power_iterations=1,
+                                                     contraction_batch_size=32),
+}
+CONTRACTION_SIZES = {
+    "d4rl": (dict(obs_dim=HOPPER["obs_dim"], action_dim=HOPPER["action_dim"], batch=HOPPER["batch"]), "dql_mlp"),
+    "robomimic": (LIFT, "residual_mlp"),
+}
+
+
+def contraction_cases() -> dict:
+    cases = {}
+    for size_name, (size, denoiser) in CONTRACTION_SIZES.items():
+        cases[f"{size_name}: base"] = project_dbc(None, size, denoiser)
+        for name, kwargs in CONTRACTION_SETTINGS.items():
+            cases[f"{size_name}: {name}"] = project_dbc(dict(contraction_coef=1.0, **kwargs), size, denoiser)
+    return cases
+
+
+def serve(group: str, threads: int) -> None:
+    """Worker loop: build ``group``'s cases, then time one call per ``run NAME`` line."""
+    import torch
+    torch.set_num_threads(threads)
+    builders = {"project": project_cases, "floor": floor_cases, "contraction": contraction_cases}
+    cases = builders[group]()
+    import torchrl_cdp
+    print("ready " + json.dumps({"cases": list(cases), "torch": torch.__version__, "threads": torch.get_num_threads(),
+                                 "package": os.path.dirname(torchrl_cdp.__file__)}), flush=True)
+    for line in sys.stdin:
+        cmd = line.rstrip("\n").split(" ", 1)
+        if cmd[0] != "run":
+            break
+        fn = cases[cmd[1]]
+        start = time.perf_counter()
+        fn()
+        print(f"ms {1e3 * (time.perf_counter() - start)}", flush=True)
+
+
+# --- the driver ---------------------------------------------------------------------------------------
+
+class Worker:
+    """A child process serving one group of cases."""
+
+    def __init__(self, label: str, argv: list[str], env: dict | None = None):
+        self.label = label
+        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     env={**os.environ, **(env or {})}, bufsize=1)
+        line = self.proc.stdout.readline()
+        while line and not line.startswith("ready "):
+            line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"worker {label} ({' '.join(argv)}) exited before it was ready")
+        self.info = json.loads(line[len("ready "):])
+        self.cases = self.info["cases"]
+
+    def run(self, name: str) -> float:
+        self.proc.stdin.write(f"run {name}\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        while line and not line.startswith("ms "):
+            line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"worker {self.label} died while running {name}")
+        return float(line.split()[1])
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.write("quit\n")
+            self.proc.stdin.close()
+        except (BrokenPipeError, ValueError):
+            pass
+        self.proc.wait(timeout=60)
+
+
+def project_worker(group: str, threads: int, src: str = REPO) -> Worker:
+    env = {"PYTHONPATH": src, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    return Worker(group if src == REPO else f"baseline {group}",
+                  [sys.executable, os.path.join(HERE, "bench_step.py"), "--worker", group, "--threads", str(threads)],
+                  env)
+
+
+def authors_worker(python: str, src: str, threads: int) -> Worker:
+    env = {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "PYTHONPATH": ""}
+    return Worker("authors", [python, os.path.join(HERE, "authors_worker.py"), "--src", src,
+                              "--threads", str(threads)], env)
+
+
+def stats(ms: list[float]) -> dict:
+    if not ms:
+        return {"n": 0, "median_ms": float("nan"), "p25_ms": float("nan"), "p75_ms": float("nan")}
+    q = statistics.quantiles(ms, n=4) if len(ms) > 1 else [ms[0]] * 3
+    return {"n": len(ms), "median_ms": statistics.median(ms), "p25_ms": q[0], "p75_ms": q[2]}
+
+
+def interleave(workers: list[Worker], warmup: int, repeats: int) -> dict:
+    """``{(group, case): [ms, ...]}`` over ``repeats`` rounds after ``warmup`` untimed ones."""
+    order = [(w, c) for w in workers for c in w.cases]
+    times = {(w.label, c): [] for w, c in order}
+    for r in range(warmup + repeats):
+        for w, c in (order if r % 2 == 0 else order[::-1]):
+            ms = w.run(c)
+            if r >= warmup:
+                times[(w.label, c)].append(ms)
+        print(f"  round {r + 1}/{warmup + repeats}", file=sys.stderr, flush=True)
+    return times
+
+
+def machine_info() -> dict:
+    cpu = "unknown"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    import torch
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "loadavg_start": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
+def _ratio(times: dict, num: tuple, den: tuple):
+    a, b = times.get(num), times.get(den)
+    if not a or not b:
+        return None
+    return statistics.median(a) / statistics.median(b)
+
+
+def checks_main(times: dict) -> dict:
+    """Each target of issue 14 as ``{value, target, met}`` (None where a group is missing)."""
+    out = {}
+
+    def check(name, value, target, larger_is_better):
+        if value is not None:
+            met = None if target is None else (value >= target if larger_is_better else value <= target)
+            out[name] = {"value": value, "target": target, "met": met}
+
+    for case in ("edp", "cdp"):
+        check(f"authors/project {case}", _ratio(times, ("authors", case), ("project", case)),
+              TARGETS["authors_over_project_iteration"], True)
+        check(f"project/floor {case}", _ratio(times, ("project", case), ("floor", case)),
+              TARGETS["project_over_floor_iteration"], False)
+    for case in ("sample_1", "sample_10x100"):
+        check(f"authors/project {case}", _ratio(times, ("authors", case), ("project", case)),
+              TARGETS["authors_over_project_sampling"], True)
+        check(f"project/floor {case}", _ratio(times, ("project", case), ("floor", case)), None, False)
+    check("project dbc_contraction/dbc", _ratio(times, ("project", "dbc_contraction"), ("project", "dbc")),
+          TARGETS["contraction_over_base"], False)
+    check("project cdp/edp", _ratio(times, ("project", "cdp"), ("project", "edp")),
+          TARGETS["contraction_over_base"], False)
+    return out
+
+
+def checks_contraction(times: dict) -> dict:
+    out = {}
+    for size_name in CONTRACTION_SIZES:
+        base = ("contraction", f"{size_name}: base")
+        for name in CONTRACTION_SETTINGS:
+            value = _ratio(times, ("contraction", f"{size_name}: {name}"), base)
+            if value is not None:
+                out[f"{size_name}: {name} / base"] = {"value": value, "target": TARGETS["contraction_over_base"],
+                                                     "met": value <= TARGETS["contraction_over_base"]}
+    return out
+
+
+def print_tables(result: dict) -> None:
+    for block in result["runs"]:
+        print(f"\n### {block['threads']} thread(s), {block['repeats']} interleaved rounds")
+        print("| group | case | ms median (p25-p75) |\n|---|---|---|")
+        for row in block["rows"]:
+            print(f"| {row['group']} | {row['case']} | {row['median_ms']:.2f} ({row['p25_ms']:.2f}-{row['p75_ms']:.2f}) |")
+        print("\n| check | value | target | met |\n|---|---|---|---|")
+        for name, c in block["checks"].items():
+            met = "-" if c["met"] is None else ("met" if c["met"] else "MISSED")
+            print(f"| {name} | {c['value']:.3f} | {c['target'] if c['target'] is not None else '-'} | {met} |")
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--section", choices=["main", "contraction"], default="main")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts (default 1 2)")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=15, help="interleaved rounds per thread count")
+    parser.add_argument("--authors-python", default=os.environ.get("CDP_AUTHORS_PYTHON"),
+                        help="python of the environment with the authors' code (docs/benchmarks.md); "
+                             "default $CDP_AUTHORS_PYTHON; skipped when unset")
+    parser.add_argument("--authors-src", default=os.environ.get("CDP_AUTHORS_SRC"),
+                        help="clone of aminabyaneh/contractive-diffusion-policy; default $CDP_AUTHORS_SRC")
+    parser.add_argument("--baseline-src", default=None, help="another checkout of this project to time too")
+    parser.add_argument("--no-floor", action="store_true", help="skip the raw-PyTorch floor")
+    parser.add_argument("--out", default=None, help="write the results as JSON")
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        serve(args.worker, args.threads[0])
+        return {}
+    authors = bool(args.authors_python and args.authors_src)
+    if args.section == "main" and not authors:
+        print("authors' code: skipped (give --authors-python and --authors-src, or set CDP_AUTHORS_PYTHON and "
+              "CDP_AUTHORS_SRC; docs/benchmarks.md says how to install it)", file=sys.stderr)
+    result = {"machine": machine_info(), "args": {k: v for k, v in vars(args).items() if k != "worker"},
+              "targets": TARGETS, "runs": []}
+    start = time.perf_counter()
+    for threads in args.threads:
+        if args.section == "contraction":
+            workers = [project_worker("contraction", threads)]
+        else:
+            workers = [project_worker("project", threads)]
+            if not args.no_floor:
+                workers.append(project_worker("floor", threads))
+            if args.baseline_src:
+                workers.append(project_worker("project", threads, os.path.abspath(args.baseline_src)))
+            if authors:
+                workers.append(authors_worker(args.authors_python, os.path.abspath(args.authors_src), threads))
+        try:
+            print(f"{threads} thread(s): {', '.join(w.label for w in workers)}", file=sys.stderr, flush=True)
+            times = interleave(workers, args.warmup, args.repeats)
+        finally:
+            for w in workers:
+                w.close()
+        rows = [{"group": g, "case": c, **stats(ms)} for (g, c), ms in times.items()]
+        checks = checks_contraction(times) if args.section == "contraction" else checks_main(times)
+        result["runs"].append({"threads": threads, "repeats": args.repeats, "rows": rows, "checks": checks,
+                               "workers": {w.label: w.info for w in workers}})
+    result["machine"]["loadavg_end"] = os.getloadavg()
+    result["machine"]["wall_s"] = time.perf_counter() - start
+    print_tables(result)
+    if args.out:
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(result, f, indent=2)
+        os.replace(tmp, args.out)
+        print(f"wrote {args.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
