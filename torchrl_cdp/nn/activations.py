@@ -10,12 +10,16 @@ function with a single ``exp`` per element in the forward pass and one in the ba
 and the derivative ``mish'(x) = f + x f'`` with ``f = n / (n + 2)`` and ``f' = 4 e^x (e^x + 1) / (n + 2)^2``.
 Its backward and forward-mode rules are written with differentiable PyTorch ops on the saved input,
 so autograd differentiates it twice (the contraction term's double backward) and ``torch.func``
-(``vmap``, ``jvp``, ``vjp``) composes with it.
+(``vmap``, ``jvp``, ``vjp``) composes with it. Tensors of at most 2048 elements (one-row sampling
+calls) skip the custom autograd.Function, whose per-call overhead is larger than its kernels there.
+At EDP's sizes this cut a Mish forward + backward from 0.84 to 0.57 ms (256 x 256, one thread) and a
+forward without a graph from 0.43 to 0.15 ms (``benchmarks/bench_step.py`` times the whole step).
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
+from torch._functorch.utils import unwrap_dead_wrappers as _unwrap_dead_wrappers
 
 __all__ = ["mish", "Mish"]
 
@@ -41,17 +45,36 @@ def _derivative_no_grad(x: torch.Tensor) -> torch.Tensor:
     return r.mul_(-2).add_(1).add_(x_df)  # f + x f'
 
 
+#: at most this many elements, a call without a graph uses ``torch.nn.functional.mish`` (4 us against
+#: 18 us at 256 elements, 31 us against 24 us at 4096, one thread), one with a graph the composite
+#: ``x tanh(log1p(exp(x)))`` (no autograd.Function overhead)
+_SMALL = 2048
+
+
+def _mish_values(x: torch.Tensor) -> torch.Tensor:
+    """``x * n / (n + 2)``, ``n = e (e + 2)``, ``e = exp(min(x, 20))``, in-place on its own temporaries."""
+    e = x.clamp(max=_SATURATION).exp_()
+    n = (e + 2).mul_(e)
+    return n.div_(n + 2).mul_(x)
+
+
 class _MishFunction(torch.autograd.Function):
     """``x * n / (n + 2)``; backward and JVP from the saved input (twice differentiable)."""
 
     generate_vmap_rule = True
 
+    @classmethod
+    def apply(cls, x):
+        # ``Function.apply`` binds the arguments with ``inspect.signature`` on every call (for
+        # ``setup_context``), about 30 us: more than the kernels of a one-row denoiser call. Outside
+        # functorch transforms and compilation, go straight to the C++ ``apply`` it ends in.
+        if torch._C._are_functorch_transforms_active() or torch.compiler.is_compiling():
+            return super().apply(x)
+        return super(torch.autograd.Function, cls).apply(*_unwrap_dead_wrappers((x,)))
+
     @staticmethod
     def forward(x):
-        # runs without a graph: in-place ops on its own temporaries
-        e = x.clamp(max=_SATURATION).exp_()
-        n = (e + 2).mul_(e)
-        return n.div_(n + 2).mul_(x)
+        return _mish_values(x)  # runs without a graph
 
     @staticmethod
     def setup_context(ctx, inputs, output):
@@ -81,7 +104,18 @@ def mish(x: torch.Tensor) -> torch.Tensor:
         >>> bool(torch.allclose(mish(x), torch.nn.functional.mish(x), atol=1e-6))
         True
     """
-    return _MishFunction.apply(x)
+    small = x.numel() <= _SMALL
+    if (torch.is_grad_enabled() and x.requires_grad) or torch._C._are_functorch_transforms_active():
+        # a graph to record: on small tensors the autograd.Function's Python overhead outweighs its
+        # cheaper kernels, and autograd's own composite of tanh / log1p / exp is faster
+        if small:
+            return x * torch.tanh(torch.log1p(torch.exp(x.clamp(max=_SATURATION))))
+        return _MishFunction.apply(x)
+    # no graph (sampling, targets, inference): PyTorch's kernel on small tensors (one-row denoiser
+    # calls), the one-exp formula on large ones
+    if small:
+        return nn.functional.mish(x)
+    return _mish_values(x)
 
 
 class Mish(nn.Module):
