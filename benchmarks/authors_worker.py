@@ -22,7 +22,7 @@ on a fixed random batch instead of a data loader, without logging:
   ``ode_dpmsolver++_2M``, EMA model) for one state, and 10 states x 100 candidates.
 
 Protocol (stdin / stdout, one line each): the worker prints ``ready <json case names>``; then
-``run NAME`` -> ``ms <float>``; ``quit`` ends it.
+``run NAME`` -> ``ms <wall-clock ms> <CPU ms of the process>``; ``quit`` ends it.
 """
 from __future__ import annotations
 
@@ -233,10 +233,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--src", required=True, help="clone of the authors' contractive-diffusion-policy repository")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--cases", nargs="+", default=None, help="serve only these cases")
     args = parser.parse_args()
     import torch
     torch.set_num_threads(args.threads)
     cases = build_cases(os.path.abspath(args.src))
+    if args.cases:
+        cases = {name: fn for name, fn in cases.items() if name in args.cases}
     out = sys.stdout
     out.write("ready " + json.dumps({"cases": list(cases), "torch": torch.__version__,
                                      "threads": torch.get_num_threads()}) + "\n")
@@ -248,10 +251,10 @@ def main() -> None:
         if cmd[0] == "run":
             fn = cases[cmd[1]]
             with contextlib.redirect_stdout(io.StringIO()):
-                start = time.perf_counter()
+                cpu, start = time.process_time(), time.perf_counter()
                 fn()
-                elapsed = time.perf_counter() - start
-            out.write(f"ms {1e3 * elapsed}\n")
+                elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
+            out.write(f"ms {1e3 * elapsed} {1e3 * cpu}\n")
             out.flush()
 
 

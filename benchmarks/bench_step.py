@@ -152,24 +152,24 @@ def floor_cases() -> dict:
     edp_contraction = ContractionSettings(coef=0.1, time_fraction=0.1, num_solver_steps=15)
     dbc_contraction = ContractionSettings(coef=1.0, num_solver_steps=15)
     return {
-        "edp": raw_floor.edp_iteration(o, a, b),
-        "cdp": raw_floor.edp_iteration(o, a, b, contraction=edp_contraction),
-        "dbc": raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"]),
-        "dbc_contraction": raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"],
-                                              contraction=dbc_contraction),
-        "sample_1": raw_floor.sampler(o, a, 1, 1),
-        "sample_10x100": raw_floor.sampler(o, a, 10, 100),
+        "edp": lambda: raw_floor.edp_iteration(o, a, b),
+        "cdp": lambda: raw_floor.edp_iteration(o, a, b, contraction=edp_contraction),
+        "dbc": lambda: raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"]),
+        "dbc_contraction": lambda: raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"],
+                                                      contraction=dbc_contraction),
+        "sample_1": lambda: raw_floor.sampler(o, a, 1, 1),
+        "sample_10x100": lambda: raw_floor.sampler(o, a, 10, 100),
     }
 
 
 def project_cases() -> dict:
     return {
-        "edp": project_edp(False),
-        "cdp": project_edp(True),
-        "dbc": project_dbc(None),
-        "dbc_contraction": project_dbc(dict(contraction_coef=1.0)),
-        "sample_1": project_sample(1, None),
-        "sample_10x100": project_sample(10, 100),
+        "edp": lambda: project_edp(False),
+        "cdp": lambda: project_edp(True),
+        "dbc": lambda: project_dbc(None),
+        "dbc_contraction": lambda: project_dbc(dict(contraction_coef=1.0)),
+        "sample_1": lambda: project_sample(1, None),
+        "sample_10x100": lambda: project_sample(10, 100),
     }
 
 
@@ -193,18 +193,20 @@ CONTRACTION_SIZES = {
 def contraction_cases() -> dict:
     cases = {}
     for size_name, (size, denoiser) in CONTRACTION_SIZES.items():
-        cases[f"{size_name}: base"] = project_dbc(None, size, denoiser)
+        cases[f"{size_name}: base"] = lambda size=size, denoiser=denoiser: project_dbc(None, size, denoiser)
         for name, kwargs in CONTRACTION_SETTINGS.items():
-            cases[f"{size_name}: {name}"] = project_dbc(dict(contraction_coef=1.0, **kwargs), size, denoiser)
+            cases[f"{size_name}: {name}"] = lambda kwargs=kwargs, size=size, denoiser=denoiser: project_dbc(
+                dict(contraction_coef=1.0, **kwargs), size, denoiser)
     return cases
 
 
-def serve(group: str, threads: int) -> None:
-    """Worker loop: build ``group``'s cases, then time one call per ``run NAME`` line."""
+def serve(group: str, threads: int, only: list[str] | None = None) -> None:
+    """Worker loop: build ``group``'s cases (those in ``only``, if given), then time one call per
+    ``run NAME`` line."""
     import torch
     torch.set_num_threads(threads)
     builders = {"project": project_cases, "floor": floor_cases, "contraction": contraction_cases}
-    cases = builders[group]()
+    cases = {name: build() for name, build in builders[group]().items() if not only or name in only}
     import torchrl_cdp
     print("ready " + json.dumps({"cases": list(cases), "torch": torch.__version__, "threads": torch.get_num_threads(),
                                  "package": os.path.dirname(torchrl_cdp.__file__)}), flush=True)
@@ -213,9 +215,9 @@ def serve(group: str, threads: int) -> None:
         if cmd[0] != "run":
             break
         fn = cases[cmd[1]]
-        start = time.perf_counter()
+        cpu, start = time.process_time(), time.perf_counter()
         fn()
-        print(f"ms {1e3 * (time.perf_counter() - start)}", flush=True)
+        print(f"ms {1e3 * (time.perf_counter() - start)} {1e3 * (time.process_time() - cpu)}", flush=True)
 
 
 # --- the driver ---------------------------------------------------------------------------------------
@@ -235,7 +237,8 @@ class Worker:
         self.info = json.loads(line[len("ready "):])
         self.cases = self.info["cases"]
 
-    def run(self, name: str) -> float:
+    def run(self, name: str) -> tuple[float, float]:
+        """Wall-clock and CPU (process) milliseconds of one call of ``name``."""
         self.proc.stdin.write(f"run {name}\n")
         self.proc.stdin.flush()
         line = self.proc.stdout.readline()
@@ -243,7 +246,8 @@ class Worker:
             line = self.proc.stdout.readline()
         if not line:
             raise RuntimeError(f"worker {self.label} died while running {name}")
-        return float(line.split()[1])
+        wall, cpu = line.split()[1:3]
+        return float(wall), float(cpu)
 
     def close(self) -> None:
         try:
@@ -254,17 +258,16 @@ class Worker:
         self.proc.wait(timeout=60)
 
 
-def project_worker(group: str, threads: int, src: str = REPO) -> Worker:
+def project_worker(group: str, threads: int, src: str = REPO, only: list[str] | None = None) -> Worker:
     env = {"PYTHONPATH": src, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-    return Worker(group if src == REPO else f"baseline {group}",
-                  [sys.executable, os.path.join(HERE, "bench_step.py"), "--worker", group, "--threads", str(threads)],
-                  env)
+    argv = [sys.executable, os.path.join(HERE, "bench_step.py"), "--worker", group, "--threads", str(threads)]
+    return Worker(group if src == REPO else f"baseline {group}", argv + (["--cases", *only] if only else []), env)
 
 
-def authors_worker(python: str, src: str, threads: int) -> Worker:
+def authors_worker(python: str, src: str, threads: int, only: list[str] | None = None) -> Worker:
     env = {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "PYTHONPATH": ""}
-    return Worker("authors", [python, os.path.join(HERE, "authors_worker.py"), "--src", src,
-                              "--threads", str(threads)], env)
+    argv = [python, os.path.join(HERE, "authors_worker.py"), "--src", src, "--threads", str(threads)]
+    return Worker("authors", argv + (["--cases", *only] if only else []), env)
 
 
 def stats(ms: list[float]) -> dict:
@@ -274,17 +277,20 @@ def stats(ms: list[float]) -> dict:
     return {"n": len(ms), "median_ms": statistics.median(ms), "p25_ms": q[0], "p75_ms": q[2]}
 
 
-def interleave(workers: list[Worker], warmup: int, repeats: int) -> dict:
-    """``{(group, case): [ms, ...]}`` over ``repeats`` rounds after ``warmup`` untimed ones."""
+def interleave(workers: list[Worker], warmup: int, repeats: int) -> tuple[dict, dict]:
+    """``{(group, case): [ms, ...]}`` of wall-clock and of CPU time, over ``repeats`` rounds after
+    ``warmup`` untimed ones."""
     order = [(w, c) for w in workers for c in w.cases]
-    times = {(w.label, c): [] for w, c in order}
+    wall = {(w.label, c): [] for w, c in order}
+    cpu = {(w.label, c): [] for w, c in order}
     for r in range(warmup + repeats):
         for w, c in (order if r % 2 == 0 else order[::-1]):
-            ms = w.run(c)
+            ms_wall, ms_cpu = w.run(c)
             if r >= warmup:
-                times[(w.label, c)].append(ms)
+                wall[(w.label, c)].append(ms_wall)
+                cpu[(w.label, c)].append(ms_cpu)
         print(f"  round {r + 1}/{warmup + repeats}", file=sys.stderr, flush=True)
-    return times
+    return wall, cpu
 
 
 def machine_info() -> dict:
@@ -344,15 +350,20 @@ def checks_contraction(times: dict) -> dict:
 
 
 def print_tables(result: dict) -> None:
+    def met(c):
+        return "-" if c["met"] is None else ("met" if c["met"] else "MISSED")
+
     for block in result["runs"]:
         print(f"\n### {block['threads']} thread(s), {block['repeats']} interleaved rounds")
-        print("| group | case | ms median (p25-p75) |\n|---|---|---|")
-        for row in block["rows"]:
-            print(f"| {row['group']} | {row['case']} | {row['median_ms']:.2f} ({row['p25_ms']:.2f}-{row['p75_ms']:.2f}) |")
-        print("\n| check | value | target | met |\n|---|---|---|---|")
+        print("| group | case | wall ms median (p25-p75) | CPU ms median (p25-p75) |\n|---|---|---|---|")
+        for r in block["rows"]:
+            print(f"| {r['group']} | {r['case']} | {r['median_ms']:.2f} ({r['p25_ms']:.2f}-{r['p75_ms']:.2f}) | "
+                  f"{r['cpu_median_ms']:.2f} ({r['cpu_p25_ms']:.2f}-{r['cpu_p75_ms']:.2f}) |")
+        print("\n| check | wall ratio | CPU ratio | target | met (wall / CPU) |\n|---|---|---|---|---|")
         for name, c in block["checks"].items():
-            met = "-" if c["met"] is None else ("met" if c["met"] else "MISSED")
-            print(f"| {name} | {c['value']:.3f} | {c['target'] if c['target'] is not None else '-'} | {met} |")
+            c_cpu = block["checks_cpu"][name]
+            target = c["target"] if c["target"] is not None else "-"
+            print(f"| {name} | {c['value']:.3f} | {c_cpu['value']:.3f} | {target} | {met(c)} / {met(c_cpu)} |")
 
 
 def main(argv=None) -> dict:
@@ -368,11 +379,12 @@ def main(argv=None) -> dict:
                         help="clone of aminabyaneh/contractive-diffusion-policy; default $CDP_AUTHORS_SRC")
     parser.add_argument("--baseline-src", default=None, help="another checkout of this project to time too")
     parser.add_argument("--no-floor", action="store_true", help="skip the raw-PyTorch floor")
+    parser.add_argument("--cases", nargs="+", default=None, help="time only these cases (e.g. edp sample_1)")
     parser.add_argument("--out", default=None, help="write the results as JSON")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        serve(args.worker, args.threads[0])
+        serve(args.worker, args.threads[0], args.cases)
         return {}
     authors = bool(args.authors_python and args.authors_src)
     if args.section == "main" and not authors:
@@ -382,26 +394,28 @@ def main(argv=None) -> dict:
               "targets": TARGETS, "runs": []}
     start = time.perf_counter()
     for threads in args.threads:
+        only = args.cases
         if args.section == "contraction":
-            workers = [project_worker("contraction", threads)]
+            workers = [project_worker("contraction", threads, only=only)]
         else:
-            workers = [project_worker("project", threads)]
+            workers = [project_worker("project", threads, only=only)]
             if not args.no_floor:
-                workers.append(project_worker("floor", threads))
+                workers.append(project_worker("floor", threads, only=only))
             if args.baseline_src:
-                workers.append(project_worker("project", threads, os.path.abspath(args.baseline_src)))
+                workers.append(project_worker("project", threads, os.path.abspath(args.baseline_src), only=only))
             if authors:
-                workers.append(authors_worker(args.authors_python, os.path.abspath(args.authors_src), threads))
+                workers.append(authors_worker(args.authors_python, os.path.abspath(args.authors_src), threads, only))
         try:
             print(f"{threads} thread(s): {', '.join(w.label for w in workers)}", file=sys.stderr, flush=True)
-            times = interleave(workers, args.warmup, args.repeats)
+            times, cpu_times = interleave(workers, args.warmup, args.repeats)
         finally:
             for w in workers:
                 w.close()
-        rows = [{"group": g, "case": c, **stats(ms)} for (g, c), ms in times.items()]
-        checks = checks_contraction(times) if args.section == "contraction" else checks_main(times)
-        result["runs"].append({"threads": threads, "repeats": args.repeats, "rows": rows, "checks": checks,
-                               "workers": {w.label: w.info for w in workers}})
+        rows = [{"group": g, "case": c, **stats(ms), **{f"cpu_{k}": v for k, v in stats(cpu_times[(g, c)]).items()}}
+                for (g, c), ms in times.items()]
+        check = checks_contraction if args.section == "contraction" else checks_main
+        result["runs"].append({"threads": threads, "repeats": args.repeats, "rows": rows, "checks": check(times),
+                               "checks_cpu": check(cpu_times), "workers": {w.label: w.info for w in workers}})
     result["machine"]["loadavg_end"] = os.getloadavg()
     result["machine"]["wall_s"] = time.perf_counter() - start
     print_tables(result)

@@ -1,0 +1,46 @@
+"""benchmarks/bench_step.py: its worker processes run, interleave, and report finite timings and checks."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_step.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("bench_step", BENCH)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
+def test_bench_step_times_project_and_floor_and_skips_the_authors(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("CDP_AUTHORS_PYTHON", raising=False)
+    monkeypatch.delenv("CDP_AUTHORS_SRC", raising=False)
+    out = tmp_path / "step.json"
+    result = _load().main(["--threads", "1", "--warmup", "0", "--repeats", "2", "--cases", "sample_1", "dbc",
+                           "--out", str(out)])
+    (run,) = result["runs"]
+    assert {(r["group"], r["case"]) for r in run["rows"]} == {
+        (g, c) for g in ("project", "floor") for c in ("sample_1", "dbc")}
+    for row in run["rows"]:
+        assert row["n"] == 2 and math.isfinite(row["median_ms"]) and row["median_ms"] > 0
+    assert run["workers"]["project"]["threads"] == 1
+    assert os.path.samefile(Path(run["workers"]["project"]["package"]).parent, BENCH.parents[1])
+    assert "project/floor sample_1" in run["checks"] and "authors/project sample_1" not in run["checks"]
+    assert json.loads(out.read_text())["runs"][0]["checks"] == run["checks"]
+    captured = capsys.readouterr()
+    assert "authors' code: skipped" in captured.err and "| project | sample_1 |" in captured.out
+
+
+@pytest.mark.skipif(not (os.environ.get("CDP_AUTHORS_PYTHON") and os.environ.get("CDP_AUTHORS_SRC")),
+                    reason="the authors' code is not installed (docs/benchmarks.md)")
+def test_bench_step_times_the_authors_code():
+    result = _load().main(["--threads", "1", "--warmup", "0", "--repeats", "1", "--cases", "sample_1", "--no-floor"])
+    checks = result["runs"][0]["checks"]
+    assert math.isfinite(checks["authors/project sample_1"]["value"])
