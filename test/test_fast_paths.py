@@ -59,7 +59,8 @@ def test_mish_values_without_a_graph_equal_the_differentiable_ones(n):
     with torch.inference_mode():
         inference = mish(x)
     graph = mish(x.clone().requires_grad_())
-    torch.testing.assert_close(fast, graph.detach(), atol=1e-6, rtol=1e-6)
+    # bitwise: sampling gives the same actions with and without autograd (test_export relies on it)
+    torch.testing.assert_close(fast, graph.detach(), atol=0, rtol=0)
     torch.testing.assert_close(inference, fast, atol=0, rtol=0)
 
 

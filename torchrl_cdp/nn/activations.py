@@ -11,7 +11,8 @@ and the derivative ``mish'(x) = f + x f'`` with ``f = n / (n + 2)`` and ``f' = 4
 Its backward and forward-mode rules are written with differentiable PyTorch ops on the saved input,
 so autograd differentiates it twice (the contraction term's double backward) and ``torch.func``
 (``vmap``, ``jvp``, ``vjp``) composes with it. Tensors of at most 2048 elements (one-row sampling
-calls) skip the custom autograd.Function, whose per-call overhead is larger than its kernels there.
+calls) use the composite ``x tanh(log1p(exp(x)))`` instead, with or without a graph: the custom
+autograd.Function's per-call overhead is larger than its kernels there.
 At EDP's sizes this cut a Mish forward + backward from 0.84 to 0.57 ms (256 x 256, one thread) and a
 forward without a graph from 0.43 to 0.15 ms (``benchmarks/bench_step.py`` times the whole step).
 """
@@ -45,9 +46,8 @@ def _derivative_no_grad(x: torch.Tensor) -> torch.Tensor:
     return r.mul_(-2).add_(1).add_(x_df)  # f + x f'
 
 
-#: at most this many elements, a call without a graph uses ``torch.nn.functional.mish`` (4 us against
-#: 18 us at 256 elements, 31 us against 24 us at 4096, one thread), one with a graph the composite
-#: ``x tanh(log1p(exp(x)))`` (no autograd.Function overhead)
+#: at most this many elements, :func:`mish` is the composite ``x tanh(log1p(exp(x)))`` (a few
+#: kernel launches; the autograd.Function costs more than its kernels save below a few thousand)
 _SMALL = 2048
 
 
@@ -104,18 +104,15 @@ def mish(x: torch.Tensor) -> torch.Tensor:
         >>> bool(torch.allclose(mish(x), torch.nn.functional.mish(x), atol=1e-6))
         True
     """
-    small = x.numel() <= _SMALL
+    # one formula per size, with or without a graph, so that sampling with and without autograd
+    # gives bitwise the same actions
+    if x.numel() <= _SMALL:
+        # small tensors (one-row denoiser calls): the autograd.Function's Python overhead outweighs
+        # its cheaper kernels; autograd differentiates this composite twice
+        return x * torch.tanh(torch.log1p(torch.exp(x.clamp(max=_SATURATION))))
     if (torch.is_grad_enabled() and x.requires_grad) or torch._C._are_functorch_transforms_active():
-        # a graph to record: on small tensors the autograd.Function's Python overhead outweighs its
-        # cheaper kernels, and autograd's own composite of tanh / log1p / exp is faster
-        if small:
-            return x * torch.tanh(torch.log1p(torch.exp(x.clamp(max=_SATURATION))))
         return _MishFunction.apply(x)
-    # no graph (sampling, targets, inference): PyTorch's kernel on small tensors (one-row denoiser
-    # calls), the one-exp formula on large ones
-    if small:
-        return nn.functional.mish(x)
-    return _mish_values(x)
+    return _mish_values(x)  # no graph to record (sampling, targets, inference): no Function overhead
 
 
 class Mish(nn.Module):
