@@ -381,8 +381,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--no-floor", action="store_true", help="skip the raw-PyTorch floor")
     parser.add_argument("--cases", nargs="+", default=None, help="time only these cases (e.g. edp sample_1)")
     parser.add_argument("--out", default=None, help="write the results as JSON")
+    parser.add_argument("--show", default=None, help="print the tables of a results JSON and exit")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.show:
+        with open(args.show) as f:
+            result = json.load(f)
+        print_tables(result)
+        return result
     if args.worker:
         serve(args.worker, args.threads[0], args.cases)
         return {}
