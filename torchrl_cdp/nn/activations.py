@@ -11,8 +11,8 @@ and the derivative ``mish'(x) = f + x f'`` with ``f = n / (n + 2)`` and ``f' = 4
 Its backward and forward-mode rules are written with differentiable PyTorch ops on the saved input,
 so autograd differentiates it twice (the contraction term's double backward) and ``torch.func``
 (``vmap``, ``jvp``, ``vjp``) composes with it. Tensors of at most 2048 elements (one-row sampling
-calls) use the composite ``x tanh(log1p(exp(x)))`` instead, with or without a graph: the custom
-autograd.Function's per-call overhead is larger than its kernels there.
+calls) take their values from PyTorch's own kernel, with or without a graph (so sampling gives bitwise
+the same actions with and without autograd), and this module's derivative when there is a graph.
 At EDP's sizes this cut a Mish forward + backward from 0.84 to 0.57 ms (256 x 256, one thread) and a
 forward without a graph from 0.43 to 0.15 ms (``benchmarks/bench_step.py`` times the whole step).
 """
@@ -46,8 +46,8 @@ def _derivative_no_grad(x: torch.Tensor) -> torch.Tensor:
     return r.mul_(-2).add_(1).add_(x_df)  # f + x f'
 
 
-#: at most this many elements, :func:`mish` is the composite ``x tanh(log1p(exp(x)))`` (a few
-#: kernel launches; the autograd.Function costs more than its kernels save below a few thousand)
+#: at most this many elements, :func:`mish` takes PyTorch's kernel for the values (one launch: 4 us
+#: against 18 us for the one-exp formula at 256 elements, 31 us against 24 us at 4096, one thread)
 _SMALL = 2048
 
 
@@ -95,6 +95,16 @@ class _MishFunction(torch.autograd.Function):
         return tangent * _derivative(x)
 
 
+class _SmallMishFunction(_MishFunction):
+    """:func:`torch.nn.functional.mish`'s values (those of a small tensor without a graph, so that both
+    agree bitwise) with :class:`_MishFunction`'s backward and JVP: PyTorch's own double backward of
+    mish is NaN from x = 88 on."""
+
+    @staticmethod
+    def forward(x):
+        return nn.functional.mish(x)
+
+
 def mish(x: torch.Tensor) -> torch.Tensor:
     """``x * tanh(softplus(x))`` (Misra 2019), equal to :func:`torch.nn.functional.mish` to float rounding.
 
@@ -106,11 +116,12 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     """
     # one formula per size, with or without a graph, so that sampling with and without autograd
     # gives bitwise the same actions
+    graph = (torch.is_grad_enabled() and x.requires_grad) or torch._C._are_functorch_transforms_active()
     if x.numel() <= _SMALL:
-        # small tensors (one-row denoiser calls): the autograd.Function's Python overhead outweighs
-        # its cheaper kernels; autograd differentiates this composite twice
-        return x * torch.tanh(torch.log1p(torch.exp(x.clamp(max=_SATURATION))))
-    if (torch.is_grad_enabled() and x.requires_grad) or torch._C._are_functorch_transforms_active():
+        # small tensors (one-row denoiser calls): PyTorch's kernel is the fastest (fewest launches);
+        # with a graph, its values with this module's twice-differentiable derivative
+        return _SmallMishFunction.apply(x) if graph else nn.functional.mish(x)
+    if graph:
         return _MishFunction.apply(x)
     return _mish_values(x)  # no graph to record (sampling, targets, inference): no Function overhead
 
