@@ -76,7 +76,8 @@ def make_batch(seed: int = 0) -> TensorDict:
     }, [BATCH])
 
 
-def edp_iteration_fn(*, torch_mish: bool = False, fused_adam: bool = True, seed: int = 0, **loss_kwargs):
+def edp_iteration_fn(*, torch_mish: bool = False, fused_adam: bool = True, seed: int = 0,
+                     contraction: dict | None = None):
     """One EDP/CDP iteration (critic update, actor update, soft update) on a fixed batch."""
     torch.manual_seed(seed)
     actor = ContractiveDiffusionActor(ACTION_DIM, OBS_DIM, num_steps=15, prediction="sample",
@@ -85,7 +86,7 @@ def edp_iteration_fn(*, torch_mish: bool = False, fused_adam: bool = True, seed:
     if torch_mish:
         use_torch_mish(actor)
         use_torch_mish(qvalue)
-    loss = EDPLoss(actor, qvalue, eta=1.0, contraction_time_fraction=0.1, **loss_kwargs)
+    loss = EDPLoss(actor, qvalue, eta=1.0, contraction={"time_fraction": 0.1, **(contraction or {})})
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     extra = {"fused": True} if fused_adam else {}
@@ -105,19 +106,18 @@ def edp_iteration_fn(*, torch_mish: bool = False, fused_adam: bool = True, seed:
 
 
 def build_cases() -> list[Case]:
-    cdp = dict(contraction_coef=0.1)
+    def cdp(**fields):
+        return edp_iteration_fn(contraction=dict(coef=0.1, **fields))
+
     return [
         Case("EDP, torch Mish, Adam", edp_iteration_fn(torch_mish=True, fused_adam=False), {"role": "before"}),
         Case("EDP", edp_iteration_fn(), {"role": "edp"}),
-        Case(f"CDP step_map, all {BATCH}", edp_iteration_fn(**cdp, contraction_type="step_map"), {"role": "cdp_all"}),
-        Case(f"CDP step_map, all {BATCH}, beta 0.99 (every sample violates)",
-             edp_iteration_fn(**cdp, contraction_type="step_map", contraction_threshold=0.99),
+        Case(f"CDP step_map, all {BATCH}", cdp(type="step_map"), {"role": "cdp_all"}),
+        Case(f"CDP step_map, all {BATCH}, beta 0.99 (every sample violates)", cdp(type="step_map", threshold=0.99),
              {"role": "cdp_all_violating"}),
-        Case(f"CDP step_map, {AUTHORS_PENALISED} samples",
-             edp_iteration_fn(**cdp, contraction_type="step_map", contraction_batch_size=AUTHORS_PENALISED),
+        Case(f"CDP step_map, {AUTHORS_PENALISED} samples", cdp(type="step_map", batch_size=AUTHORS_PENALISED),
              {"role": "cdp_authors_count"}),
-        Case(f"CDP frobenius_x0, {AUTHORS_PENALISED} samples",
-             edp_iteration_fn(**cdp, contraction_type="frobenius_x0", contraction_batch_size=AUTHORS_PENALISED),
+        Case(f"CDP frobenius_x0, {AUTHORS_PENALISED} samples", cdp(type="frobenius_x0", batch_size=AUTHORS_PENALISED),
              {"role": "cdp_authors_form"}),
     ]
 
