@@ -3,6 +3,7 @@ from .common import contraction_loss, contraction_term, diffusion_loss
 from .dbc import DBCLoss
 from .edp import EDPLoss
 from .idql import IDQLLoss
+from .utils import SoftUpdate
 
-__all__ = ["ContractionConfig", "DBCLoss", "EDPLoss", "IDQLLoss", "contraction_loss", "contraction_term",
+__all__ = ["ContractionConfig", "DBCLoss", "EDPLoss", "IDQLLoss", "SoftUpdate", "contraction_loss", "contraction_term",
            "diffusion_loss"]

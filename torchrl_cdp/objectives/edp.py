@@ -25,7 +25,6 @@ from torchrl.objectives.utils import (
 from torchrl.objectives.value import ValueEstimatorBase
 
 from ..contraction.config import ContractionConfig
-from ..modules.q_selection import QValueMLP
 from .common import _check_finite, contraction_loss, diffusion_loss
 
 __all__ = ["EDPLoss"]
@@ -344,10 +343,11 @@ class EDPLoss(LossModule):
         """:meth:`QValueMLP.forward_ensemble <torchrl_cdp.modules.QValueMLP.forward_ensemble>` when the Q
         network is a :func:`~torchrl_cdp.modules.make_qvalue_network` critic reading ``[observation,
         action]`` (equal to the vmapped call up to float rounding, and cheaper: no vmap, no parameter
-        swaps); ``None`` otherwise, and with ``deactivate_vmap=True``."""
+        swaps); ``None`` otherwise, and with ``deactivate_vmap=True``. Looked up by the method (critics
+        arrive as arguments: ``objectives`` does not import ``modules``)."""
         net = self.qvalue_network
         module = getattr(net, "module", None)
-        if (self.deactivate_vmap or not isinstance(module, QValueMLP) or len(net.in_keys) != 2
+        if (self.deactivate_vmap or not callable(getattr(module, "forward_ensemble", None)) or len(net.in_keys) != 2
                 or net.in_keys[1] != self.tensor_keys.action or len(net.out_keys) != 1):
             return None
         return module.forward_ensemble
