@@ -64,12 +64,17 @@ def _check_finite(name, x):
         raise ValueError(f"{name} holds non-finite values (NaN or inf); check the dataset and its normalisation")
 
 
-def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | TensorDictBase | None):
+def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | TensorDictBase | None, *,
+                   time_distribution="uniform", loss_weighting: str = "none"):
     """Per-sample denoising loss of ``actor`` on a batch: MSE on the noise (``prediction="epsilon"``)
     or on the clean action (``"sample"``), averaged over action dimensions. ``observation`` is a
     tensor or, for an actor with a TensorDict-reading ``observation_encoder``, a TensorDict; it is
     encoded once, and the contraction term reuses that condition (held fixed: the Jacobian is in
     the noisy action only, while the parameters, encoder's included, still get its gradient).
+
+    ``time_distribution`` draws the training times (``"uniform"``, ``"power:k"``, ``"logsnr"``,
+    ``"lognormal:m,s"``) and ``loss_weighting`` rescales each sample's MSE (``"none"``, ``"min_snr:g"``);
+    see :mod:`torchrl_cdp.diffusion.training_times` and docs/recipe.md for what they measured.
 
     Returns ``(loss [B], flat action [B, D], noise, t [B], cond)``; the contraction term reuses them.
     """
@@ -83,12 +88,18 @@ def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | Tens
     if cond is not None and cond.shape[0] != flat.shape[0]:
         raise ValueError(f"observation batch {tuple(obs_batch)} does not match action batch {tuple(batch)}")
     sched = actor.schedule
-    t = sched.t_eps + (sched.t_max - sched.t_eps) * torch.rand(flat.shape[0], device=flat.device, dtype=flat.dtype)
+    from ..diffusion.training_times import loss_weight, make_time_distribution, parse_weighting
+
+    weighting = parse_weighting(loss_weighting)
+    t = make_time_distribution(time_distribution).sample(flat.shape[0], sched, device=flat.device, dtype=flat.dtype)
     noise = torch.randn_like(flat)
     noisy, _ = actor.add_noise(flat, t, noise)
     out = actor.model_output(noisy, t, cond)
     target = noise if actor.prediction == "epsilon" else flat
     loss = (out - target).pow(2).mean(-1)
+    weight = loss_weight(weighting, t, sched, actor.prediction)
+    if weight is not None:
+        loss = weight * loss
     return loss.reshape(batch), flat, noise, t, cond
 
 
