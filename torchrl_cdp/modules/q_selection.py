@@ -97,16 +97,35 @@ class QSelectionActor(TensorDictModuleBase):
             ``loss.target_qvalue_network_params``); ``None`` uses ``qvalue_network`` as it is.
         actor_params: parameters loaded into ``actor`` while sampling (e.g. the EMA/target copy);
             ``None`` uses the actor's own.
+        selection_start: training steps the critic needs before it is trusted to choose. While
+            :attr:`training_step` is below it the policy returns one plain sample of the actor
+            (no candidates, no critic call): a young critic picks out-of-distribution actions
+            (docs/recipe.md, 'Candidate selection'). 0 (default): always select.
+        selection_warmup: over this many steps after ``selection_start`` the softmax temperature
+            grows linearly from 0 (a uniform pick among the candidates, i.e. a plain sample) to
+            ``temperature``; 0: the full temperature at once. Ignored with ``temperature=None``.
+
+    The trainer tells the policy how far the critic has trained by setting :attr:`training_step`
+    (``None``, the default, counts as fully trained); :meth:`current_temperature` and
+    :meth:`selects` give the schedule at that step.
 
     Use :meth:`from_loss` to build it from an :class:`~torchrl_cdp.EDPLoss`; the parameters are
     shared, not copied, so the policy follows training.
     """
 
     def __init__(self, actor, qvalue_network, *, num_candidates: int = 50, temperature: float | None = None,
-                 qvalue_params: TensorDictBase | None = None, actor_params: TensorDictBase | None = None):
+                 qvalue_params: TensorDictBase | None = None, actor_params: TensorDictBase | None = None,
+                 selection_start: int = 0, selection_warmup: int = 0):
         super().__init__()
         if int(num_candidates) < 1:
             raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+        for name, value in (("selection_start", selection_start), ("selection_warmup", selection_warmup)):
+            if isinstance(value, bool) or int(value) != value or value < 0:
+                raise ValueError(f"{name} must be an int >= 0 (training steps), got {value!r}")
+        self.selection_start = int(selection_start)
+        self.selection_warmup = int(selection_warmup)
+        #: gradient steps the critic has had; set by the trainer (None: trained, select as configured)
+        self.training_step: int | None = None
         if temperature is not None and not temperature >= 0:
             raise ValueError(f"temperature must be >= 0 or None, got {temperature}")
         self.actor = actor
@@ -132,6 +151,23 @@ class QSelectionActor(TensorDictModuleBase):
         return cls(loss.actor_network, loss.qvalue_network,
                    actor_params=getattr(loss, f"{prefix}actor_network_params"),
                    qvalue_params=getattr(loss, f"{prefix}qvalue_network_params"), **kwargs)
+
+    def selects(self) -> bool:
+        """Whether the critic chooses among candidates at :attr:`training_step`."""
+        return self.training_step is None or self.training_step >= self.selection_start
+
+    def current_temperature(self) -> float | None:
+        """The softmax temperature at :attr:`training_step` (``None``: argmax): 0 before ``selection_start``,
+        then a linear ramp over ``selection_warmup`` steps to ``temperature``."""
+        if self.temperature is None:
+            return None
+        if self.training_step is None:
+            return self.temperature
+        if self.training_step < self.selection_start:
+            return 0.0
+        if self.selection_warmup == 0:
+            return self.temperature
+        return self.temperature * min(1.0, (self.training_step - self.selection_start) / self.selection_warmup)
 
     def scores(self, tensordict: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
         """``min_i Q_i(s, a_k)`` of candidates ``[*S, N, *action_shape]``: ``[*S, N]``."""
@@ -165,13 +201,18 @@ class QSelectionActor(TensorDictModuleBase):
         mode = exploration_type()
         observation = tensordict.get(self.actor.in_keys[0])
         params = self.actor_params.to_module(self.actor) if self.actor_params is not None else contextlib.nullcontext()
+        if not self.selects():  # a young critic: the actor's own sample, under the caller's exploration type
+            with params:
+                tensordict.set(self.action_key, self.actor.sample(observation))
+            return tensordict
         with params, set_exploration_type(ExplorationType.RANDOM):
             candidates = self.actor.sample(observation, num_samples=self.num_candidates)
         q = self.scores(tensordict, candidates)  # [*S, N]
-        if self.temperature is None or mode not in (None, ExplorationType.RANDOM):
+        temperature = self.current_temperature()
+        if temperature is None or mode not in (None, ExplorationType.RANDOM):
             index = q.argmax(-1)
         else:
-            index = torch.distributions.Categorical(logits=self.temperature * q).sample()
+            index = torch.distributions.Categorical(logits=temperature * q).sample()
         n_act = len(self.actor.action_shape)
         gather = index.reshape(*index.shape, 1, *([1] * n_act)).expand(*index.shape, 1, *self.actor.action_shape)
         action = candidates.gather(index.ndim, gather).squeeze(index.ndim)
