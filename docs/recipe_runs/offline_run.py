@@ -1,0 +1,54 @@
+"""Run examples/offline_rl/edp_cdp.py with Hydra overrides, training times from $CDP_TIME_DIST
+(see patch.py), and at each evaluation also the evaluation policy with other candidate counts
+($CDP_EVAL_VARIANTS, e.g. "1,5": eval/n1_normalized_score, eval/n5_... in the same run's logs).
+
+    python docs/recipe_runs/offline_run.py [hydra overrides ...]
+"""
+import copy
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+import patch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "examples" / "offline_rl" / "edp_cdp.py"
+
+
+def main():
+    td, lw = patch.apply()
+    print(f"training times: {td}, weighting: {lw}", flush=True)
+    spec = importlib.util.spec_from_file_location("edp_cdp_example", EXAMPLE)
+    mod = importlib.util.module_from_spec(spec)
+    sys.argv[0] = str(EXAMPLE)
+    spec.loader.exec_module(mod)
+    variants = [int(v) for v in os.environ.get("CDP_EVAL_VARIANTS", "").split(",") if v]
+    original = mod.evaluate
+
+    def evaluate(agent, env, cfg, step, ref, diagnostic_obs):
+        metrics = original(agent, env, cfg, step, ref, diagnostic_obs)
+        if agent.diffusion_actor is None or not hasattr(agent.policy, "num_candidates"):
+            return metrics
+        default_n = agent.policy.num_candidates
+        for n in variants:
+            agent.policy.num_candidates = n
+            try:
+                extra = original(agent, env, cfg, step, ref, None)
+            finally:
+                agent.policy.num_candidates = default_n
+            key = "eval/normalized_score" if "eval/normalized_score" in extra else "eval/return"
+            metrics[f"eval/n{n}_{key.split('/')[1]}"] = extra[key]
+        return metrics
+
+    mod.evaluate = evaluate
+    inner = mod.main
+    while hasattr(inner, "__wrapped__"):
+        inner = inner.__wrapped__
+    inner.__module__ = "__main__"  # Hydra then finds config.yaml beside the script's file
+    mod.main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""Figures and tables of docs/recipe.md from the committed run logs in docs/recipe_runs/.
+
+    python docs/recipe_runs/plot.py      # writes docs/recipe_runs/{toy_curves,offline_curves}.png
+"""
+import csv
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+HERE = Path(__file__).parent
+TRUTH = 0.113
+
+
+def toy_curves():
+    path = HERE / "toy_curves.history.jsonl"
+    if not path.exists():
+        return
+    runs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
+    for run in runs:
+        steps = [h["step"] for h in run["history"]]
+        if len(steps) < 3:
+            continue
+        label = " ".join(p for p in run["setting"].split() if not p.startswith(("steps=", "seed=", "log_every=")))
+        axes[0].plot(steps, [h["within_mode_spread"] for h in run["history"]], marker="o", ms=2, label=label)
+        axes[1].plot(steps, [h["min_mode_share"] for h in run["history"]], marker="o", ms=2)
+    axes[0].axhline(TRUTH, color="k", lw=0.8, label="truth 0.113")
+    axes[0].axhline(1.3 * TRUTH, color="k", lw=0.8, ls="--", label="1.3 x truth (target)")
+    axes[0].set(xlabel="gradient step", ylabel="within-mode spread (3 states x 256 samples)", ylim=(0.1, 0.42),
+                title="2-D toy, plain DBC, seed 0: spread over training")
+    axes[1].axhline(0.25, color="k", lw=0.8)
+    axes[1].set(xlabel="gradient step", ylabel="smallest mode share (truth 0.25)", title="mode coverage")
+    axes[0].legend(fontsize=6, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(HERE / "toy_curves.png", dpi=110)
+    plt.close(fig)
+
+
+def read_scalar(path):
+    with open(path) as f:
+        return [(int(float(r[0])), float(r[1])) for r in csv.reader(f) if r]
+
+
+def offline_curves():
+    runs = sorted(p for p in (HERE / "offline").glob("*") if p.is_dir())
+    if not runs:
+        return
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for i, run in enumerate(runs):
+        for name, style in (("normalized_score", "-"), ("n1_normalized_score", "--"), ("n5_normalized_score", ":")):
+            path = run / f"{name}.csv"
+            if path.exists():
+                rows = read_scalar(path)
+                label = f"{run.name} ({'N=50 Q-selected' if name == 'normalized_score' else name.split('_')[0][1:] and 'N=' + name.split('_')[0][1:]})"
+                ax.plot([r[0] for r in rows], [r[1] for r in rows], style, marker="o", ms=3, color=f"C{i}", label=label)
+    ax.axhline(76, color="k", lw=0.8, ls="--", label="MSE-BC 76 (issue 14)")
+    ax.set(xlabel="gradient step", ylabel="normalized score (10 episodes)", title="PointMaze UMaze, CDP main job, 1 seed: every run unconverged (below MSE-BC)")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(HERE / "offline_curves.png", dpi=110)
+    plt.close(fig)
+
+
+def toy_table():
+    """Markdown rows of toy.csv, seeds of the same setting averaged (mean, and min-max when several)."""
+    groups = {}
+    with open(HERE / "toy.csv") as f:
+        for row in csv.DictReader(f):
+            params = dict(p.split("=", 1) for p in row["setting"].split())
+            params.pop("seed", None)
+            if params.get("steps") == "1200":
+                params.pop("steps")
+            key = " ".join(f"{k}={v}" for k, v in sorted(params.items()))
+            groups.setdefault(key, []).append(row)
+    cols = ["within_mode_spread", "min_mode_share", "coverage_error", "centre_error", "distance"]
+    lines = ["| setting (steps=1200 unless given; else lr 1e-3 constant, batch 256, uniform) | seeds | spread | min mode share | coverage error | centre error | sliced W2 |",
+             "|---|---|---|---|---|---|---|"]
+    for key, rows in groups.items():
+        cells = []
+        for c in cols:
+            vals = [float(r[c]) for r in rows]
+            mean = sum(vals) / len(vals)
+            cells.append(f"{mean:.3f}" + (f" ({min(vals):.3f}-{max(vals):.3f})" if len(vals) > 1 else ""))
+        lines.append(f"| {key} | {len(rows)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    toy_curves()
+    offline_curves()
+    print(toy_table())
