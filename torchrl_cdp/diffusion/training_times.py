@@ -43,7 +43,7 @@ import torch
 from .schedules import VPSchedule
 
 __all__ = ["TimeDistribution", "UniformTime", "PowerTime", "LogSNRTime", "LogNormalTime", "TIME_DISTRIBUTIONS",
-           "make_time_distribution", "LOSS_WEIGHTINGS", "parse_weighting", "loss_weight"]
+           "make_time_distribution", "LOSS_WEIGHTINGS", "parse_weighting", "loss_weight", "diffusion_options"]
 
 
 def _parse(spec: str, kind: str) -> tuple[str, list[float]]:
@@ -223,3 +223,10 @@ def loss_weight(weighting: tuple[str, float | None], t: torch.Tensor, schedule: 
     snr = torch.exp(2.0 * schedule.log_snr(t))
     clipped = snr.clamp(max=gamma)
     return clipped / snr if prediction == "epsilon" else clipped
+
+
+def diffusion_options(time_distribution: str | TimeDistribution = "uniform", loss_weighting: str = "none") -> dict:
+    """The losses' ``time_distribution`` / ``loss_weighting`` keywords checked once (at construction), as
+    keywords of :func:`torchrl_cdp.objectives.diffusion_loss`."""
+    parse_weighting(loss_weighting)
+    return {"time_distribution": make_time_distribution(time_distribution), "loss_weighting": loss_weighting}

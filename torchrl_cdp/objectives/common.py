@@ -143,12 +143,13 @@ def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Te
     return out, lam
 
 
-def behaviour_cloning_terms(actor, action: torch.Tensor, observation, settings: ContractionSettings):
+def behaviour_cloning_terms(actor, action: torch.Tensor, observation, settings: ContractionSettings,
+                            **diffusion_kwargs):
     """The actor objective of :class:`~torchrl_cdp.DBCLoss` and :class:`~torchrl_cdp.objectives.IDQLLoss`:
     per-sample diffusion loss ``[*B]``, ``settings.coef * mean(L_c)`` (a scalar, 0 without contraction),
     and the detached means of ``lambda_max`` and of the penalty (NaN without contraction). Call it with
     the actor's parameters in place (``params.to_module(actor)``)."""
-    loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
+    loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation, **diffusion_kwargs)
     if settings.coef > 0:
         penalty, lam = contraction_term(actor, flat, noise, t, cond, settings)
         return loss_diff, settings.coef * penalty.mean(), lam.detach().mean(), penalty.detach().mean()

@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
+from ..diffusion.training_times import diffusion_options
 from .common import ContractionSettings, behaviour_cloning_terms
 
 __all__ = ["DBCLoss"]
@@ -31,6 +32,9 @@ class DBCLoss(LossModule):
         contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
         contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
         num_probes: probes of the matrix-free Frobenius estimator.
+        time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
+            ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
+        loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks in the input are honoured
             as in every TorchRL loss (:attr:`loss_mask_key`).
 
@@ -79,7 +83,8 @@ class DBCLoss(LossModule):
     def __init__(self, actor_network, *, contraction_coef: float = 0.0, contraction_threshold: float = 0.1,
                  contraction_type: str = DEFAULT_CONTRACTION_TYPE, num_power_iterations: int = 3,
                  contraction_time_fraction: float = 1.0, contraction_batch_size: int | None = None,
-                 contraction_estimator: str = "auto", num_probes: int = 1, reduction: str = "mean"):
+                 contraction_estimator: str = "auto", num_probes: int = 1, reduction: str = "mean",
+                 time_distribution: str = "uniform", loss_weighting: str = "none"):
         self._in_keys = None
         super().__init__()
         if reduction not in ("mean", "sum", "none"):
@@ -90,6 +95,7 @@ class DBCLoss(LossModule):
             batch_size=contraction_batch_size, estimator=contraction_estimator, num_probes=int(num_probes),
             num_solver_steps=getattr(actor_network, "num_steps", 15),
         )
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self.convert_to_functional(actor_network, "actor_network")
         self.reduction = reduction
 
@@ -130,7 +136,7 @@ class DBCLoss(LossModule):
             observation = tensordict.get(obs_keys[0]) if obs_keys else None
         with self.actor_network_params.to_module(self.actor_network):
             loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
-                self.actor_network, action, observation, self.contraction)
+                self.actor_network, action, observation, self.contraction, **self.diffusion_options)
         num_samples = loss_diff.numel()
         loss_diff = self._reduce_loss(loss_diff, tensordict)
         if self.reduction == "sum":

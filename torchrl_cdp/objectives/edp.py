@@ -25,6 +25,7 @@ from torchrl.objectives.utils import (
 from torchrl.objectives.value import ValueEstimatorBase
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
+from ..diffusion.training_times import diffusion_options
 from .common import ContractionSettings, _check_finite, contraction_term, diffusion_loss
 
 __all__ = ["EDPLoss"]
@@ -87,6 +88,9 @@ class EDPLoss(LossModule):
         contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
         contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
         num_probes: probes of the matrix-free Frobenius estimators.
+        time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
+            ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
+        loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         max_q_backup: take the maximum over ``num_target_actions`` next actions (AntMaze).
         num_target_actions: ``a'`` drawn per next state; default 10 with ``max_q_backup``, else 1.
         loss_function: critic distance, ``"l2"`` (default, EDP's MSE), ``"l1"`` or ``"smooth_l1"``.
@@ -187,7 +191,8 @@ class EDPLoss(LossModule):
                  num_probes: int = 1, max_q_backup: bool = False, num_target_actions: int | None = None,
                  loss_function: str = "l2", priority_key: str | None = None, separate_losses: bool = False,
                  reduction: str = "mean", deactivate_vmap: bool = False,
-                 use_prioritized_weights: str | bool = "auto"):
+                 use_prioritized_weights: str | bool = "auto", time_distribution: str = "uniform",
+                 loss_weighting: str = "none"):
         self._in_keys = None
         super().__init__()
         for attr in ("sample", "x0_from_condition", "action_shape", "schedule"):
@@ -216,6 +221,7 @@ class EDPLoss(LossModule):
             batch_size=contraction_batch_size, estimator=contraction_estimator, num_probes=int(num_probes),
             num_solver_steps=getattr(actor_network, "num_steps", 15),
         )
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self._set_deprecated_ctor_keys(priority=priority_key)
         self.use_prioritized_weights = use_prioritized_weights
         self.deactivate_vmap = deactivate_vmap
@@ -369,7 +375,7 @@ class EDPLoss(LossModule):
         settings = self.contraction
         with self.actor_network_params.to_module(self.actor_network):
             actor = self.actor_network
-            loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
+            loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation, **self.diffusion_options)
             if self.action_approximation:
                 # EDP: a freshly noised dataset action mapped back to a0 by one network call
                 sched = actor.schedule

@@ -18,6 +18,7 @@ from torchrl.objectives import IQLLoss
 from torchrl.objectives.utils import ValueEstimators
 
 from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
+from ..diffusion.training_times import diffusion_options
 from .common import ContractionSettings, _check_finite, behaviour_cloning_terms
 
 __all__ = ["IDQLLoss"]
@@ -74,6 +75,9 @@ class IDQLLoss(IQLLoss):
         contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
         contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
         num_probes: probes of the matrix-free Frobenius estimators.
+        time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
+            ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
+        loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         separate_losses: parameters the critic shares with the actor are trained by the actor loss only.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks (:attr:`loss_mask_key`) are
             honoured as in every TorchRL loss.
@@ -151,7 +155,7 @@ class IDQLLoss(IQLLoss):
                  contraction_time_fraction: float = 1.0, num_power_iterations: int = 3,
                  contraction_batch_size: int | None = None, contraction_estimator: str = "auto",
                  num_probes: int = 1, separate_losses: bool = False, reduction: str = "mean",
-                 deactivate_vmap: bool = False):
+                 deactivate_vmap: bool = False, time_distribution: str = "uniform", loss_weighting: str = "none"):
         for attr in ("sample", "encode", "action_shape", "schedule"):
             if not hasattr(actor_network, attr):
                 raise TypeError(f"actor_network must be a ContractiveDiffusionActor (missing {attr!r}), "
@@ -180,6 +184,7 @@ class IDQLLoss(IQLLoss):
                          loss_function=loss_function, expectile=float(expectile), separate_losses=separate_losses,
                          reduction=reduction, deactivate_vmap=deactivate_vmap, scalar_output_mode="exclude")
         self.contraction = contraction
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         del self.temperature  # IQL's advantage-weighting temperature: IDQL's actor loss has none
 
     def convert_to_functional(self, module, module_name, expand_dim=None, create_target_params=False,
@@ -248,7 +253,7 @@ class IDQLLoss(IQLLoss):
         action = tensordict.get(self.tensor_keys.action)
         with self.actor_network_params.to_module(actor):
             loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
-                actor, action, actor.read_observation(tensordict), self.contraction)
+                actor, action, actor.read_observation(tensordict), self.contraction, **self.diffusion_options)
         # the contraction term is one number per batch (possibly on a sub-batch): spread over the samples
         loss_actor = self._reduce_loss(loss_diff + loss_contr, tensordict=tensordict)
         with torch.no_grad():
