@@ -13,7 +13,11 @@ from torchrl_cdp.toy import ToyMixture, ToyRunConfig, sliced_wasserstein, train_
 
 @pytest.fixture(scope="module")
 def runs():
-    common = dict(steps=600, seed=0, eval_samples=1024)
+    # the recipe these claims were measured with (lr 1e-3 constant, uniform times, batch 256); under the
+    # ToyRunConfig defaults since docs/recipe.md (a DBC within 1.3x of the true spread) they do not hold at
+    # 600 steps (seed 0: CDP spread 0.257 against DBC 0.203, sensitivity 0.489 against 0.388)
+    common = dict(steps=600, seed=0, eval_samples=1024, lr=1e-3, lr_schedule="constant", time_distribution="uniform",
+                  batch_size=256)
     dbc = train_toy(ToyRunConfig(contraction_coef=0.0, **common))
     cdp = train_toy(ToyRunConfig(contraction_type=DEFAULT_CONTRACTION_TYPE, contraction_coef=1.0, **common))
     return dbc.metrics, cdp.metrics
@@ -66,3 +70,19 @@ def test_mode_statistics_of_the_truth():
         # RMS distance of a 2-D isotropic Gaussian to its mean: std * sqrt(2)
         assert abs(float(stats["within_mode_spread"]) - mix.mode_std * 2 ** 0.5) < 0.01
         assert float(stats["centre_error"]) < 0.01
+
+
+def test_recipe_options_reach_the_run():
+    """The recipe's knobs reach the run: bad names fail, the prediction target is the actor's, and the
+    history logs the spread and the smallest mode share at each log step."""
+    with pytest.raises(ValueError, match="lr_schedule"):
+        train_toy(ToyRunConfig(steps=2, dataset_size=64, batch_size=32, eval_samples=16, hidden_dim=16,
+                               lr_schedule="linear"))
+    with pytest.raises(ValueError, match="unknown time_distribution"):
+        train_toy(ToyRunConfig(steps=2, dataset_size=64, batch_size=32, eval_samples=16, hidden_dim=16,
+                               time_distribution="gauss"))
+    res = train_toy(ToyRunConfig(steps=4, log_every=2, dataset_size=64, batch_size=32, eval_samples=16,
+                                 hidden_dim=16, prediction="sample", time_distribution="power:3"))
+    assert [h["step"] for h in res.history] == [2, 4]
+    assert all(0 < h["within_mode_spread"] < 2 and 0 <= h["min_mode_share"] <= 0.25 for h in res.history)
+    assert res.actor.prediction == "sample"

@@ -90,10 +90,16 @@ class ToyRunConfig:
     contraction_time_fraction: float = 1.0
     seed: int = 0
     steps: int = 3000
-    batch_size: int = 256
+    # the recipe of docs/recipe.md ('Toy'): with uniform times, lr 1e-3 and batch 256 plain DBC's spread is 3x the
+    # truth at 1200 steps; lognormal times with lr 1e-2 decaying to 0 and batch 512 bring it to 1.3x
+    batch_size: int = 512
     dataset_size: int = 2000
-    lr: float = 1e-3
+    lr: float = 1e-2
+    lr_schedule: str = "cosine"  # "cosine" (to 0 at ``steps``) or "constant"
     hidden_dim: int = 128
+    prediction: str = "epsilon"  # what the denoiser predicts: "epsilon" or "sample"
+    time_distribution: str = "lognormal:-1.6,1.2"  # training times, see torchrl_cdp.diffusion.training_times
+    loss_weighting: str = "none"
     solver: str = "dpmsolver++_2m"
     num_steps: int = 15
     eval_states: tuple = (-0.5, 0.0, 0.5)
@@ -120,7 +126,7 @@ class ToyResult:
 def make_toy_actor(cfg: ToyRunConfig) -> ContractiveDiffusionActor:
     return ContractiveDiffusionActor(
         action_dim=2, obs_dim=1, spec=Bounded(-1.0, 1.0, shape=(2,)), solver=cfg.solver,
-        num_steps=cfg.num_steps, denoiser_kwargs={"hidden_dim": cfg.hidden_dim},
+        num_steps=cfg.num_steps, denoiser_kwargs={"hidden_dim": cfg.hidden_dim}, prediction=cfg.prediction,
     )
 
 
@@ -174,8 +180,13 @@ def train_toy(cfg: ToyRunConfig, progress: bool = False) -> ToyResult:
     actor = make_toy_actor(cfg)
     loss_fn = DBCLoss(actor, contraction_coef=cfg.contraction_coef, contraction_type=cfg.contraction_type,
                       contraction_threshold=cfg.contraction_threshold,
-                      contraction_time_fraction=cfg.contraction_time_fraction)
+                      contraction_time_fraction=cfg.contraction_time_fraction,
+                      time_distribution=cfg.time_distribution, loss_weighting=cfg.loss_weighting)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr)
+    if cfg.lr_schedule not in ("constant", "cosine"):
+        raise ValueError(f"lr_schedule must be 'constant' or 'cosine', got {cfg.lr_schedule!r}")
+    cosine = lambda step: 0.5 * (1 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))  # noqa: E731
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optim, cosine if cfg.lr_schedule == "cosine" else lambda _: 1.0)
     history, snapshots, step_time = [], {}, 0.0
     snap_states = torch.tensor(cfg.eval_states, dtype=torch.float32).reshape(-1, 1)
     bar = tqdm(range(1, cfg.steps + 1), disable=not progress, desc=f"{cfg.contraction_type} g={cfg.contraction_coef}")
@@ -187,6 +198,7 @@ def train_toy(cfg: ToyRunConfig, progress: bool = False) -> ToyResult:
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()
+        scheduler.step()
         step_time += time.perf_counter() - start
         if step in cfg.snapshot_steps:
             snapshots[step] = _samples(actor, snap_states, 256, seed=0)
@@ -194,9 +206,14 @@ def train_toy(cfg: ToyRunConfig, progress: bool = False) -> ToyResult:
             g = torch.Generator().manual_seed(0)
             sens = actor_sensitivity(actor, snap_states[:1], num_samples=16, num_iterations=4, generator=g)
             lam_step = lambda_profile(actor, snap_states[:1], num_samples=8)["lambda_step"].amax(0).median()
+            acts = _samples(actor, snap_states, 256, seed=0)
+            centres = cfg.mixture.centres(snap_states)
+            stats = [mode_statistics(acts[i], centres[i]) for i in range(len(snap_states))]
             history.append({"step": step, "loss_diffusion": float(out["loss_diffusion"].detach()),
                             "lambda_max": float(out["lambda_max"]), "lambda_step_max": float(lam_step),
-                            "sensitivity": float(sens.median())})
+                            "sensitivity": float(sens.median()),
+                            "within_mode_spread": float(torch.stack([r["within_mode_spread"] for r in stats]).nanmean()),
+                            "min_mode_share": float(torch.stack([r["share"].min() for r in stats]).mean())})
             bar.set_postfix(loss=f"{float(out['loss_diffusion'].detach()):.3f}", sens=f"{float(sens.median()):.2f}")
     metrics = evaluate_toy(actor, cfg.mixture, cfg.eval_states, cfg.eval_samples)
     metrics["step_ms"] = torch.tensor(1000 * step_time / cfg.steps)
