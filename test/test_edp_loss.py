@@ -418,7 +418,7 @@ def test_q_term_gradient_path(monkeypatch, action_approximation):
     # isolate the Q-term: the diffusion loss keeps its graph but contributes no gradient
     original_diffusion_loss = edp.diffusion_loss
     monkeypatch.setattr(edp, "diffusion_loss",
-                        lambda *a: (lambda out: (out[0] * 0,) + out[1:])(original_diffusion_loss(*a)))
+                        lambda *a, **k: (lambda out: (out[0] * 0,) + out[1:])(original_diffusion_loss(*a, **k)))
     loss, _ = loss_fn.actor_loss(transitions())
     num_steps = loss_fn.actor_network.num_steps
     assert len(calls) == (2 if action_approximation else 1 + num_steps)
