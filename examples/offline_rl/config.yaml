@@ -57,7 +57,7 @@ network:
   num_candidates: 50      # evaluation policy: actions drawn per state (EDP: 50, AntMaze 200) ...
   weight_temperature: 300.0  # ... one kept with probability softmax(weight_temperature * min Q) (EDP: MuJoCo 300, Kitchen 5)
   selection_start: 10000  # ... but only once the critic has trained this many steps; before, the actor's own sample
-                          # (docs/recipe.md: at <= 3000 steps Q-selection scored 13-26 points below it on UMaze)
+                          # (docs/recipe.md: at <= 3000 steps Q-selection scored 8-24 points below it on UMaze)
   sampling_temperature: 0.5  # scale of the initial noise at evaluation (EDP: 0.5); training samples with 1
 
 loss:
