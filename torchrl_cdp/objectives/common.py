@@ -23,12 +23,17 @@ def _check_finite(name, x):
         raise ValueError(f"{name} holds non-finite values (NaN or inf); check the dataset and its normalisation")
 
 
-def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | TensorDictBase | None):
+def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | TensorDictBase | None, *,
+                   time_distribution="uniform", loss_weighting: str = "none"):
     """Per-sample denoising loss of ``actor`` on a batch: MSE on the noise (``prediction="epsilon"``)
     or on the clean action (``"sample"``), averaged over action dimensions. ``observation`` is a
     tensor or, for an actor with a TensorDict-reading ``observation_encoder``, a TensorDict; it is
     encoded once, and the contraction term reuses that condition (held fixed: the Jacobian is in
     the noisy action only, while the parameters, encoder's included, still get its gradient).
+
+    ``time_distribution`` draws the training times (``"uniform"``, ``"power:k"``, ``"logsnr"``,
+    ``"lognormal:m,s"``) and ``loss_weighting`` rescales each sample's MSE (``"none"``, ``"min_snr:g"``);
+    see :mod:`torchrl_cdp.diffusion.training_times` and docs/recipe.md for what they measured.
 
     Returns ``(loss [B], flat action [B, D], noise, t [B], cond)``; the contraction term reuses them.
     """
@@ -42,12 +47,18 @@ def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | Tens
     if cond is not None and cond.shape[0] != flat.shape[0]:
         raise ValueError(f"observation batch {tuple(obs_batch)} does not match action batch {tuple(batch)}")
     sched = actor.schedule
-    t = sched.t_eps + (sched.t_max - sched.t_eps) * torch.rand(flat.shape[0], device=flat.device, dtype=flat.dtype)
+    from ..diffusion.training_times import loss_weight, make_time_distribution, parse_weighting
+
+    weighting = parse_weighting(loss_weighting)
+    t = make_time_distribution(time_distribution).sample(flat.shape[0], sched, device=flat.device, dtype=flat.dtype)
     noise = torch.randn_like(flat)
     noisy, _ = actor.add_noise(flat, t, noise)
     out = actor.model_output(noisy, t, cond)
     target = noise if actor.prediction == "epsilon" else flat
     loss = (out - target).pow(2).mean(-1)
+    weight = loss_weight(weighting, t, sched, actor.prediction)
+    if weight is not None:
+        loss = weight * loss
     return loss.reshape(batch), flat, noise, t, cond
 
 
@@ -135,9 +146,10 @@ def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise
     return config.coef * penalty.mean(), lam.detach().mean(), penalty.detach().mean()
 
 
-def behaviour_cloning_terms(actor, action: torch.Tensor, observation, config: ContractionConfig):
+def behaviour_cloning_terms(actor, action: torch.Tensor, observation, config: ContractionConfig, **diffusion_kwargs):
     """The actor objective of :class:`~torchrl_cdp.DBCLoss` and :class:`~torchrl_cdp.objectives.IDQLLoss`:
     per-sample diffusion loss ``[*B]`` and :func:`contraction_loss` on the same data and noise. Call it
-    with the actor's parameters in place (``params.to_module(actor)``)."""
-    loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
+    with the actor's parameters in place (``params.to_module(actor)``); ``diffusion_kwargs`` go to
+    :func:`diffusion_loss` (``time_distribution``, ``loss_weighting``)."""
+    loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation, **diffusion_kwargs)
     return (loss_diff, *contraction_loss(actor, config, flat, noise, t, cond))

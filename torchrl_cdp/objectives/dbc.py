@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from ..contraction.config import ContractionConfig
+from ..diffusion.training_times import diffusion_options
 from .common import behaviour_cloning_terms
 
 __all__ = ["DBCLoss"]
@@ -24,6 +25,9 @@ class DBCLoss(LossModule):
     Keyword Args:
         contraction: the contraction term, a :class:`~torchrl_cdp.contraction.ContractionConfig` or a
             mapping of its fields (``None``, the default, or ``coef = 0``: plain DBC, no Jacobian computed).
+        time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
+            ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
+        loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks in the input are honoured
             as in every TorchRL loss (:attr:`loss_mask_key`).
 
@@ -69,12 +73,14 @@ class DBCLoss(LossModule):
     target_actor_network_params: TensorDictParams
     out_keys = ["loss_diffusion", "loss_contraction", "lambda_max", "contraction_violation"]
 
-    def __init__(self, actor_network, *, contraction: ContractionConfig | dict | None = None, reduction: str = "mean"):
+    def __init__(self, actor_network, *, contraction: ContractionConfig | dict | None = None, reduction: str = "mean",
+                 time_distribution: str = "uniform", loss_weighting: str = "none"):
         self._in_keys = None
         super().__init__()
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         self.contraction = ContractionConfig.coerce(contraction)
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self.convert_to_functional(actor_network, "actor_network")
         self.reduction = reduction
 
@@ -115,7 +121,7 @@ class DBCLoss(LossModule):
             observation = tensordict.get(obs_keys[0]) if obs_keys else None
         with self.actor_network_params.to_module(self.actor_network):
             loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
-                self.actor_network, action, observation, self.contraction)
+                self.actor_network, action, observation, self.contraction, **self.diffusion_options)
         num_samples = loss_diff.numel()
         loss_diff = self._reduce_loss(loss_diff, tensordict)
         if self.reduction == "sum":

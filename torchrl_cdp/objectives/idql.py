@@ -18,6 +18,7 @@ from torchrl.objectives import IQLLoss
 from torchrl.objectives.utils import ValueEstimators
 
 from ..contraction.config import ContractionConfig
+from ..diffusion.training_times import diffusion_options
 from .common import _check_finite, behaviour_cloning_terms
 
 __all__ = ["IDQLLoss"]
@@ -68,6 +69,9 @@ class IDQLLoss(IQLLoss):
         loss_function: critic distance, ``"l2"`` (default; IDQL's MSE), ``"l1"`` or ``"smooth_l1"``.
         contraction: the contraction term, a :class:`~torchrl_cdp.contraction.ContractionConfig` or a
             mapping of its fields (``None``, the default, or ``coef = 0``: plain IDQL, no Jacobian computed).
+        time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
+            ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
+        loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         separate_losses: parameters the critic shares with the actor are trained by the actor loss only.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks (:attr:`loss_mask_key`) are
             honoured as in every TorchRL loss.
@@ -141,8 +145,9 @@ class IDQLLoss(IQLLoss):
 
     def __init__(self, actor_network, qvalue_network, value_network, *, num_qvalue_nets: int = 2,
                  expectile: float = 0.7, loss_function: str = "l2",
-                 contraction: ContractionConfig | dict | None = None, separate_losses: bool = False, reduction: str = "mean",
-                 deactivate_vmap: bool = False):
+                 contraction: ContractionConfig | dict | None = None, separate_losses: bool = False,
+                 reduction: str = "mean", deactivate_vmap: bool = False, time_distribution: str = "uniform",
+                 loss_weighting: str = "none"):
         for attr in ("sample", "encode", "action_shape", "schedule"):
             if not hasattr(actor_network, attr):
                 raise TypeError(f"actor_network must be a ContractiveDiffusionActor (missing {attr!r}), "
@@ -166,6 +171,7 @@ class IDQLLoss(IQLLoss):
                          loss_function=loss_function, expectile=float(expectile), separate_losses=separate_losses,
                          reduction=reduction, deactivate_vmap=deactivate_vmap, scalar_output_mode="exclude")
         self.contraction = contraction
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         del self.temperature  # IQL's advantage-weighting temperature: IDQL's actor loss has none
 
     def convert_to_functional(self, module, module_name, expand_dim=None, create_target_params=False,
@@ -234,7 +240,7 @@ class IDQLLoss(IQLLoss):
         action = tensordict.get(self.tensor_keys.action)
         with self.actor_network_params.to_module(actor):
             loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
-                actor, action, actor.read_observation(tensordict), self.contraction)
+                actor, action, actor.read_observation(tensordict), self.contraction, **self.diffusion_options)
         # the contraction term is one number per batch (possibly on a sub-batch): spread over the samples
         loss_actor = self._reduce_loss(loss_diff + loss_contr, tensordict=tensordict)
         with torch.no_grad():
