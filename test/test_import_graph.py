@@ -180,7 +180,7 @@ ALLOWED = {
     "torchrl_cdp.nn": set(),
     "torchrl_cdp.contraction": {"torchrl_cdp.diffusion"},
     "torchrl_cdp.modules": {"torchrl_cdp.diffusion", "torchrl_cdp.nn"},
-    "torchrl_cdp.objectives": {"torchrl_cdp.contraction"},
+    "torchrl_cdp.objectives": {"torchrl_cdp.contraction", "torchrl_cdp.diffusion"},
     "torchrl_cdp.data": set(),
     "torchrl_cdp.envs": {"torchrl_cdp.data"},
     "torchrl_cdp.experts": {"torchrl_cdp.data", "torchrl_cdp.envs"},
