@@ -54,16 +54,16 @@ _spec = importlib.util.spec_from_file_location("_offline_rl_aggregate", _AGGREGA
 aggregate = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(aggregate)
 
+from torchrl_cdp.runs import load_algo_specs  # noqa: E402
 from torchrl_cdp.training import read_scalars  # noqa: E402
 
-#: algo.name -> column title, in the paper's column order (Table 1; Table 2, then the MLP pair)
-ALGOS = {
-    "offline": {"bc": "BC", "iql": "IQL", "dql": "DQL", "edp": "EDP", "idql": "IDQL", "cdp": "CDP"},
-    "imitation": {"bc_gmm": "BC-GMM", "dp_dit": "DP-DiT", "dp_unet": "DP-Unet", "dbc_dit": "DBC-DiT",
-                  "cdp_dit": "CDP-DiT", "cdp_unet": "CDP-Unet", "dbc": "DBC", "cdp": "CDP"},
-}
+#: the algorithms as their algo/*.yaml declare them, in the paper's column order (Table 1; Table 2, then the MLP pair)
+SPECS = {mode: load_algo_specs(Path(__file__).resolve().parent / folder / "algo", mode)
+         for mode, folder in (("offline", "offline_rl"), ("imitation", "imitation"))}
+#: algo.name -> column title
+ALGOS = {mode: {name: spec.title for name, spec in specs.items()} for mode, specs in SPECS.items()}
 #: the algorithms whose policy is not a diffusion sampler: no sampler sensitivity
-NOT_DIFFUSION = frozenset({"bc", "iql", "bc_gmm"})
+NOT_DIFFUSION = frozenset(name for specs in SPECS.values() for name, spec in specs.items() if not spec.diffusion)
 #: the score of each table: (title in aggregate.METRICS, decimals)
 SCORE = {"offline": ("normalized score", 1), "imitation": ("success rate", 2)}
 SENSITIVITY = ("sampler sensitivity", 3)
@@ -72,21 +72,25 @@ ROW_KEYS = ("dataset", "obs", "env.name", "replay_buffer.data_fraction", "replay
 DATA_KEYS = ("replay_buffer.data_fraction", "replay_buffer.action_noise")
 DEFAULT_SPLIT = ("loss.contraction_coef",)
 #: besides aggregate.IGNORED: settings that never make two runs different experiments
-IGNORED = tuple(aggregate.IGNORED) + ("replay_buffer.scratch_dir", "algo.name")
+IGNORED = tuple(aggregate.IGNORED) + ("replay_buffer.scratch_dir", "algo.")
 _GAMMA = "loss.contraction_coef"
 
 
 def algo_name(config: dict, mode: str) -> str:
-    """The algorithm of a run from its flattened Hydra config: ``algo.name``, else the contract's rule for
-    runs made before the ``algo`` switch.
+    """The algorithm of a run from its flattened Hydra config: ``algo.name`` when the run's ``algo`` node
+    declares its identity (``algo.loss``, ...); else the rules of the runs made before: an offline ``cdp`` /
+    ``edp`` named by its gamma, and before the ``algo`` switch existed a name from the coefficient (and the
+    imitation denoiser).
 
     Examples
     --------
     >>> algo_name({"algo.name": "iql", "loss.contraction_coef": 0.0}, "offline")
     'iql'
+    >>> algo_name({"algo.name": "cdp", "algo.loss": "edp", "loss.contraction_coef": 0.0}, "offline")
+    'cdp'
     >>> algo_name({"loss.contraction_coef": 0.1}, "offline"), algo_name({"loss.contraction_coef": 0}, "offline")
     ('cdp', 'edp')
-    >>> algo_name({"algo.name": "cdp", "loss.contraction_coef": 0.0}, "offline")  # the default algo with gamma 0
+    >>> algo_name({"algo.name": "cdp", "loss.contraction_coef": 0.0}, "offline")  # before identity was declared
     'edp'
     >>> algo_name({"loss.contraction_coef": 0.0, "network.denoiser": "dit"}, "imitation")
     'dbc_dit'
@@ -96,8 +100,10 @@ def algo_name(config: dict, mode: str) -> str:
     if mode not in ALGOS:
         raise ValueError(f"mode must be one of {sorted(ALGOS)}, got {mode!r}")
     name = config.get("algo.name")
+    if name is not None and "algo.loss" in config:  # declared by its algo/*.yaml: the name is the algorithm
+        return str(name)
     coef = float(config[_GAMMA])
-    if mode == "offline" and name in ("edp", "cdp"):  # as edp_cdp.py's run_label: EDP is CDP with gamma 0
+    if mode == "offline" and name in ("edp", "cdp"):  # edp_cdp.py's label then: EDP was CDP with gamma 0
         return "cdp" if coef > 0 else "edp"
     if name is not None:
         return str(name)
@@ -238,7 +244,7 @@ def arrange(records: list[dict], mode: str, split: tuple[str, ...] = DEFAULT_SPL
     for record in records:
         keys = [k for k in split if k in splitting.get(record["algo"], [])]
         values = tuple((k, _hashable(record["config"].get(k))) for k in keys)
-        title = ALGOS[mode].get(record["algo"], record["algo"])
+        title = ALGOS[mode].get(record["algo"]) or record["config"].get("algo.title") or record["algo"]
         if values:
             title += " (" + ", ".join(f"{_short(k)}={_value_text(v)}" for k, v in values) + ")"
         column = Column(record["algo"], values, title)
@@ -290,9 +296,17 @@ def _check_cell(row_text: str, column: Column, members: list[dict]) -> None:
 
 
 def _stats(layout: Layout, row: tuple, column: Column, title: str) -> list[float]:
-    if title == SENSITIVITY[0] and column.algo in NOT_DIFFUSION:
+    if title == SENSITIVITY[0] and not _diffusion(column, layout):
         return []  # no sampler: "-" whatever was logged
     return [r["values"][title] for r in layout.cells.get((row, column), []) if title in r["values"]]
+
+
+def _diffusion(column: Column, layout: Layout) -> bool:
+    """The column's policy is a diffusion sampler: as its runs declare (``algo.actor``), else as its algo file does."""
+    declared = {r["config"].get("algo.actor") for r in layout.runs(column)} - {None}
+    if declared:
+        return declared == {"diffusion"}
+    return column.algo not in NOT_DIFFUSION
 
 
 def _time_per_100k(record: dict) -> float | None:

@@ -28,7 +28,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from torchrl_cdp.training import CDP_METRICS, check_scalars, read_scalars, required_metrics
+from torchrl_cdp.runs import AlgoSpec, load_algo_specs
+from torchrl_cdp.training import CDP_METRICS, check_scalars, contraction_coef, read_scalars, required_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "offline_rl" / "edp_cdp.py"
@@ -58,7 +59,7 @@ IMITATION_SMOKE_OVERRIDES = [
     "network.hidden_dim=32", "network.num_steps=4", "network.num_extra_steps=2",
 ]
 
-#: what a run of ``examples/offline_rl/edp_cdp.py`` logs when its algorithm's loss is not ``EDPLoss`` (edp, cdp, dql:
+#: what a run of ``examples/offline_rl/edp_cdp.py`` logs by its ``algo.loss``, when that is not ``edp`` (edp, cdp, dql:
 #: :func:`torchrl_cdp.training.required_metrics`), at every log step and at the last one
 OFFLINE_TRAIN_METRICS = {
     "bc": ("train/loss_bc",),
@@ -66,8 +67,6 @@ OFFLINE_TRAIN_METRICS = {
     "idql": ("train/loss_actor", "train/loss_qvalue", "train/loss_value", "train/loss_diffusion",
              "train/loss_contraction", "train/state_action_value", "train/state_value"),
 }
-#: the offline algorithms whose policy is not a diffusion sampler: no contraction term, no sampler sensitivity
-OFFLINE_NO_SAMPLER = ("bc", "iql")
 #: what every run of ``examples/imitation/dbc_cdp.py`` logs, at every log step and at the last one
 IMITATION_TRAIN_METRICS = ("train/loss_diffusion", "train/loss_contraction", "train/lr", "train/steps_per_s")
 #: ... but a BC-GMM run (``algo=bc_gmm``), which has a likelihood loss and no sampler
@@ -81,10 +80,16 @@ def is_imitation_run(config: dict) -> bool:
     return "obs" in config
 
 
-def _algo(config: dict) -> str | None:
-    """``algo.name`` of a run's config; ``None`` for a run made before the ``algo`` switch."""
+def _spec(config: dict, family: str) -> AlgoSpec | None:
+    """The algorithm of a run's config: as its ``algo`` node declares it, else (runs made before the algo files
+    declared it) as the algo file of its name does; ``None`` for a run made before the ``algo`` switch."""
     algo = config.get("algo")
-    return algo.get("name") if isinstance(algo, dict) else None
+    if not isinstance(algo, dict) or "name" not in algo:
+        return None
+    if "loss" in algo:
+        return AlgoSpec.from_config(algo, family)
+    folder = (IMITATION_EXAMPLE if family == "imitation" else EXAMPLE).parent / "algo"
+    return load_algo_specs(folder, family).get(algo["name"])
 
 
 def offline_required_metrics(config: dict) -> list[str]:
@@ -95,12 +100,12 @@ def offline_required_metrics(config: dict) -> list[str]:
         ...                           "logger": {"diagnostic_states": 16}})
         ['train/loss_bc', 'train/lr', 'train/steps_per_s', 'eval/return']
     """
-    algo = _algo(config)
-    if algo not in OFFLINE_TRAIN_METRICS:  # EDPLoss: edp, cdp, dql, and the runs without an algo
+    spec = _spec(config, "offline")
+    if spec is None or spec.loss not in OFFLINE_TRAIN_METRICS:  # EDPLoss: edp, cdp, dql, and the runs without an algo
         return required_metrics(config)
-    names = [*OFFLINE_TRAIN_METRICS[algo], "train/lr", "train/steps_per_s", "eval/return"]
-    if algo not in OFFLINE_NO_SAMPLER:
-        if float(config["loss"]["contraction_coef"]) > 0:
+    names = [*OFFLINE_TRAIN_METRICS[spec.loss], "train/lr", "train/steps_per_s", "eval/return"]
+    if spec.diffusion:
+        if contraction_coef(config) > 0:
             names += CDP_METRICS
         if config["logger"].get("diagnostic_states"):
             names.append("eval/sampler_sensitivity")
@@ -120,9 +125,10 @@ def run_required_metrics(config: dict) -> list[str]:
     """
     if not is_imitation_run(config):
         return offline_required_metrics(config)
-    likelihood = _algo(config) == "bc_gmm"
+    spec = _spec(config, "imitation")
+    likelihood = spec is not None and not spec.diffusion
     names = list(IMITATION_LIKELIHOOD_METRICS if likelihood else IMITATION_TRAIN_METRICS)
-    if float(config["loss"]["contraction_coef"]) > 0:
+    if contraction_coef(config) > 0:
         names += CDP_METRICS
     if config["logger"].get("eval_episodes"):
         names += IMITATION_EVAL_METRICS

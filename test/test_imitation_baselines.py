@@ -23,7 +23,7 @@ from omegaconf import open_dict
 from tensordict import TensorDict
 
 from torchrl_cdp.checkpoint import load_checkpoint
-from torchrl_cdp.training import check_scalars, read_scalars
+from torchrl_cdp.training import check_scalars, config_differences, read_scalars
 
 pytest.importorskip("robosuite")
 
@@ -112,8 +112,11 @@ def test_every_algo_composes_and_builds_its_row(algo):
     actor, loss = EXAMPLE.make_actor_and_loss(cfg, (horizon, 7), 19)
     batch = TensorDict({"observation": torch.randn(6, obs_steps, 19), "action": torch.rand(6, horizon, 7) * 2 - 1}, [6])
     out = loss(batch)
-    assert EXAMPLE.loss_terms(cfg) == tuple(k for k in out.keys() if k.startswith("loss_"))
-    total = sum(out[name] for name in EXAMPLE.loss_terms(cfg))
+    spec = EXAMPLE.algo_spec(cfg)
+    assert (spec.name, spec.family, spec.diffusion) == (algo, "imitation", algo != "bc_gmm")
+    assert spec.uses_contraction == algo.startswith("cdp") and (spec.baseline is None) == (not spec.uses_contraction)
+    assert EXAMPLE.loss_terms(spec) == tuple(k for k in out.keys() if k.startswith("loss_"))
+    total = sum(out[name] for name in EXAMPLE.loss_terms(spec))
     assert torch.isfinite(total)
     total.backward()
     assert all(p.grad is not None for p in loss.parameters() if p.requires_grad)
@@ -149,7 +152,7 @@ def test_unknown_algo_and_contraction_on_bc_gmm_are_clear_errors(tmp_path, robom
     with pytest.raises(ValueError, match=r"algo=bc_gmm has no diffusion sampler to contract: "
                                          r"loss.contraction_coef must be 0, got 0.01"):
         run_in_process(["algo=bc_gmm", "loss.contraction_coef=0.01"], tmp_path / "run", robomimic_root)
-    with pytest.raises(ValueError, match=r"algo.name must be one of \['cdp', 'dbc', .*'bc_gmm'\].*got 'dp'"):
+    with pytest.raises(ValueError, match=r"algo.name must be one of \['bc_gmm', 'dp_dit', .*'cdp'\].*got 'dp'"):
         run_in_process(["algo.name=dp"], tmp_path / "run", robomimic_root)
     # a CDP row without its term is its baseline under the CDP name: said, not forbidden (a gamma sweep may hold 0)
     with pytest.warns(UserWarning, match="algo=cdp_unet with loss.contraction_coef=0 trains dp_unet but records"), \
@@ -224,8 +227,8 @@ def test_runs_made_before_the_switch_resume_under_their_row():
     old = {key: value for key, value in current.items() if key not in ("algo", "gmm")}
     old["network"] = {k: v for k, v in current["network"].items() if k not in ("unet", "time_spacing")}
     upgraded = EXAMPLE.upgrade_legacy_config(old, current)
-    assert upgraded["algo"] == {"name": "cdp_dit"} and upgraded["network"]["time_spacing"] == "logsnr"
-    assert EXAMPLE.config_differences(upgraded, current) == []
+    assert upgraded["algo"] == current["algo"] and upgraded["network"]["time_spacing"] == "logsnr"
+    assert config_differences(upgraded, current) == []
     assert "algo" not in old  # the checkpoint's own dict is left as it was
     # a run labelled by its coefficient and denoiser when the current row is not a diffusion row
     gmm = EXAMPLE.OmegaConf.to_container(compose_config(["algo=bc_gmm"]), resolve=True)

@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "offline_rl" / "edp_cdp.py"
 SOTA = ROOT / "sota-check"
 ALGOS = ("bc", "iql", "dql", "edp", "idql", "cdp")
+DIFFUSION = ("dql", "edp", "idql", "cdp")  # the rows with a diffusion sampler
 TINY = [
     "replay_buffer.pointmaze_steps=2000", "replay_buffer.pointmaze_reference_episodes=2", "replay_buffer.batch_size=32",
     "network.hidden_dim=16", "network.critic_hidden_dim=16", "network.num_candidates=4", "bc.hidden_dim=16",
@@ -107,13 +108,16 @@ def _transitions(n=256, obs_dim=3, seed=0):
 def test_algo_switch_builds_each_rows_loss_and_policy(algo):
     cfg = composed([f"algo={algo}"])
     assert cfg.algo.name == algo
-    agent = example.BUILDERS[algo](cfg, 4, 2, _spec(), torch.device("cpu"))
+    spec = example.algo_spec(cfg)
+    assert (spec.name, spec.family, spec.diffusion, spec.uses_contraction) == (algo, "offline", algo in DIFFUSION,
+                                                                              algo == "cdp")
+    agent = example.BUILDERS[spec.loss](cfg, 4, 2, _spec(), torch.device("cpu"))
     expected_loss = {"bc": BCLoss, "iql": IQLLoss, "dql": EDPLoss, "edp": EDPLoss, "idql": IDQLLoss, "cdp": EDPLoss}
     assert type(agent.loss) is expected_loss[algo]
     expected_policy = {"bc": torch.nn.Module, "iql": torch.nn.Module, "dql": QSelectionActor, "edp": QSelectionActor,
                        "idql": IDQLSelectionActor, "cdp": QSelectionActor}
     assert isinstance(agent.policy, expected_policy[algo])
-    assert (agent.diffusion_actor is not None) == (algo in example.DIFFUSION_ALGOS)
+    assert (agent.diffusion_actor is not None) == (algo in DIFFUSION)
     assert (agent.exploration_type is ExplorationType.DETERMINISTIC) == (algo in ("bc", "iql"))
     assert (float(cfg.loss.contraction_coef) > 0) == (algo == "cdp")
     if algo == "dql":  # Diffusion-QL: the Q term on the chain, 5 DDPM steps, epsilon prediction, "vp" schedule
@@ -137,13 +141,20 @@ def test_algo_switch_builds_each_rows_loss_and_policy(algo):
         "bc": [True], "iql": [True, False, False], "idql": [True, False, False]}.get(algo, [True, True])
 
 
-def test_run_label_tells_edp_from_cdp_by_the_coefficient_and_rejects_bad_rows():
-    assert example.run_label(composed([])) == "cdp"
-    assert example.run_label(composed(["loss.contraction_coef=0"])) == "edp"  # how runs before the switch made EDP
-    assert example.run_label(composed(["algo=edp", "loss.contraction_coef=0.1"])) == "cdp"
-    assert example.run_label(composed(["algo=dql", "loss.contraction_coef=0.1"])) == "dql"  # CDP on top of DQL
+def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
+    assert example.algo_spec(composed([])).name == "cdp"
+    assert example.algo_spec(composed(["algo=edp", "loss.contraction_coef=0.1"])).name == "edp"
+    assert example.algo_spec(composed(["algo=dql", "loss.contraction_coef=0.1"])).name == "dql"  # CDP on top of DQL
+    # the CDP row without its term trains EDP under the CDP name: said, not renamed
+    with pytest.warns(UserWarning, match="algo=cdp with loss.contraction_coef=0 trains edp but records the run as cdp"):
+        assert example.algo_spec(composed(["loss.contraction_coef=0"])).name == "cdp"
     with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql', 'dql', 'edp', 'idql', 'cdp'\]"):
-        example.run_label(composed(["algo.name=td3"]))
+        example.algo_spec(composed(["algo.name=td3"]))
+    with pytest.raises(ValueError, match=r"algo.loss='td3' has no builder in this script; expected one of \['bc', "
+                                         r"'edp', 'idql', 'iql'\]"):
+        example.algo_spec(composed(["algo.loss=td3"]))
+    with pytest.raises(ValueError, match="algo.actor must be one of"):
+        example.algo_spec(composed(["algo.actor=flow"]))
 
 
 @pytest.mark.parametrize("algo", ["bc", "iql"])
@@ -170,7 +181,7 @@ def test_every_row_trains_and_is_evaluated_in_the_simulator(algo, tmp_path, loca
     required = smoke.run_required_metrics(config)
     scalars = read_scalars(run_dir)
     assert check_scalars(scalars, required + ["eval/normalized_score"], final_step=20) == []
-    assert ("eval/sampler_sensitivity" in scalars) == (algo in example.DIFFUSION_ALGOS)
+    assert ("eval/sampler_sensitivity" in scalars) == (algo in DIFFUSION)
     assert ("train/lambda_max" in scalars) == (algo == "cdp")
 
 

@@ -126,6 +126,28 @@ def test_resume_to_a_longer_run_and_after_sigkill(tmp_path, minari_root):
 
 
 @pytest.mark.slow
+def test_resume_between_two_log_rows_logs_what_an_uninterrupted_run_logs(tmp_path, minari_root, monkeypatch):
+    # a checkpoint every 15 steps, a log row every 10: the checkpoint at 15 holds the sums of steps 11-15, which
+    # the resumed run's row at step 20 must average with steps 16-20 (the log accumulator is in the checkpoint)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
+    common = ["seed=2", "optim.gradient_steps=40", "logger.log_interval=10", "logger.checkpoint_interval=15",
+              "logger.eval_iter=40", "logger.keep_checkpoints=5"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    run_in_process(common, straight)
+    run_in_process(common, split)
+    for step in (30, 40):  # as if killed after the checkpoint at step 15
+        (split / "checkpoints" / f"ckpt_{step:08d}.pt").unlink()
+    run_in_process([*common, "resume=true"], split)
+    a, b = read_scalars(straight), read_scalars(split)
+    train = [name for name in a if name.startswith("train/") and name != "train/steps_per_s"]
+    assert "train/loss_qvalue" in train and "train/lambda_max" in train
+    for name in train:
+        assert [step for step, _ in b[name]] == [10, 20, 30, 40], name
+        assert b[name] == a[name], name
+    assert load_checkpoint(split / "checkpoints" / "ckpt_00000040.pt")["log_accumulator"]["count"] == 0
+
+
+@pytest.mark.slow
 def test_joblib_sweep_over_coef_and_seed_then_aggregate(tmp_path, minari_root):
     sweep = tmp_path / "multirun"
     proc = run_script(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}",

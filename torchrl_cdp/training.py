@@ -30,8 +30,8 @@ import os
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
-__all__ = ["CDP_METRICS", "RUN_METRICS", "check_scalars", "config_differences", "config_value", "last_values",
-           "read_scalars", "required_metrics", "scalar_files", "truncate_scalars"]
+__all__ = ["CDP_METRICS", "RUN_METRICS", "check_scalars", "config_differences", "config_value", "contraction_coef",
+           "last_values", "read_scalars", "required_metrics", "scalar_files", "truncate_scalars"]
 
 Scalars = dict[str, list[tuple[int, float]]]
 
@@ -44,6 +44,16 @@ RUN_METRICS = (
 CDP_METRICS = ("train/lambda_max", "train/contraction_violation")
 
 
+def contraction_coef(config: Mapping) -> float:
+    """The contraction coefficient gamma of a run's (nested) config.
+
+    Example:
+        >>> contraction_coef({"loss": {"contraction_coef": 0.1}})
+        0.1
+    """
+    return float(config["loss"]["contraction_coef"])
+
+
 def required_metrics(config: Mapping) -> list[str]:
     """The metrics a run of ``examples/offline_rl/edp_cdp.py`` with this (Hydra) config must have logged.
 
@@ -52,7 +62,7 @@ def required_metrics(config: Mapping) -> list[str]:
         ['train/lambda_max', 'train/contraction_violation', 'eval/sampler_sensitivity']
     """
     names = list(RUN_METRICS)
-    if float(config["loss"]["contraction_coef"]) > 0:
+    if contraction_coef(config) > 0:
         names += CDP_METRICS
     if config["logger"].get("diagnostic_states"):
         names.append("eval/sampler_sensitivity")

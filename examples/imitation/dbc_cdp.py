@@ -28,75 +28,77 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
-import math
 import os
-import random
 import re
 import shutil
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
-import matplotlib
+import numpy as np
+import torch
+import torch.distributed as dist
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.optim.lr_scheduler import LambdaLR
+from torchrl.objectives import BCLoss
+from tqdm.auto import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.distributed as dist  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
-from torch import nn  # noqa: E402
-from torch.nn.parallel import DistributedDataParallel  # noqa: E402
-from torch.optim.lr_scheduler import LambdaLR  # noqa: E402
-from torchrl.objectives import BCLoss  # noqa: E402
-from torchrl.record.loggers import get_logger  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
-
-from torchrl_cdp import EMA, ContractiveDiffusionActor, DBCLoss  # noqa: E402
-from torchrl_cdp.checkpoint import (  # noqa: E402
-    CheckpointManager,
-    get_rng_state,
-    load_checkpoint,
-    load_state_into,
-    set_rng_state,
-    state_of,
-)
-from torchrl_cdp.contraction import sampler_sensitivity  # noqa: E402
-from torchrl_cdp.data import (  # noqa: E402
+from torchrl_cdp import EMA, ContractiveDiffusionActor, DBCLoss
+from torchrl_cdp.checkpoint import get_rng_state, load_state_into, set_rng_state, state_of
+from torchrl_cdp.data import (
     ActionNormalizer,
     EpisodeWindowTransform,
     ObservationNormStats,
     load_robomimic,
     make_robomimic_replay_buffer,
 )
-from torchrl_cdp.data.scripted_demos import ROBOMIMIC_TASKS as SCRIPTED_TASKS  # noqa: E402
-from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset, robomimic_datasets_root  # noqa: E402
-from torchrl_cdp.modules.gmm import make_gmm_actor  # noqa: E402
-from torchrl_cdp.envs.robosuite import (  # noqa: E402
+from torchrl_cdp.data.scripted_demos import ROBOMIMIC_TASKS as SCRIPTED_TASKS
+from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset, robomimic_datasets_root
+from torchrl_cdp.envs.robosuite import (
     ROBOMIMIC_TASKS,
     evaluate_chunked_policy,
     make_robomimic_env,
     offscreen_rendering_problem,
     parse_env_args,
 )
-from torchrl_cdp.nn import ObservationEncoder  # noqa: E402
-from torchrl_cdp.training import config_differences, truncate_scalars  # noqa: E402
-from torchrl_cdp.training import config_value as _get  # noqa: E402
+from torchrl_cdp.modules.gmm import make_gmm_actor
+from torchrl_cdp.nn import ObservationEncoder
+from torchrl_cdp.runs import (
+    CONTRACTION_ONLY,
+    AlgoSpec,
+    LogAccumulator,
+    MetricHistory,
+    cosine_decay,
+    due,
+    make_logger,
+    median_sampler_sensitivity,
+    open_run_folder,
+    plot_history,
+    resolve_algo,
+    run_checkpoint_entries,
+    seed_everything,
+    upgrade_saved_config,
+    write_summary,
+)
+from torchrl_cdp.training import config_value as _get
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
 RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "network.device", "network.num_threads",
                   "env.serial", "replay_buffer.root", "replay_buffer.scratch_dir")
-# the rows selected with algo=NAME (algo/NAME.yaml); the paper's Table 2 column of each: README.md beside this file
-DIFFUSION_ALGOS = ("cdp", "dbc", "dbc_dit", "cdp_dit", "dp_dit", "dp_unet", "cdp_unet")  # DBCLoss
-LIKELIHOOD_ALGOS = ("bc_gmm",)  # BCLoss on a Gaussian mixture: no sampler, nothing to contract
-ALGOS = DIFFUSION_ALGOS + LIKELIHOOD_ALGOS
-BASELINE_OF = {"cdp": "dbc", "cdp_dit": "dbc_dit", "cdp_unet": "dp_unet"}  # each CDP row is its baseline + gamma
-# metrics without meaning when contraction_coef is 0 (the loss returns NaN for them)
-CONTRACTION_ONLY = ("lambda_max", "contraction_violation")
+# the panels of training_curves.png: (title, metrics drawn in it)
+PANELS = (
+    ("success rate", ["eval/success_rate"]),
+    ("loss_diffusion (loss_bc: BC-GMM's NLL)", ["train/loss_diffusion", "train/loss_bc"]),
+    ("loss_contraction", ["train/loss_contraction"]),
+    ("lambda_max (training batch)", ["train/lambda_max"]),
+    ("sampler sensitivity |da0/da1| (EMA actor)", ["eval/sampler_sensitivity"]),
+    ("episode length", ["eval/episode_length"]),
+)
 DOWNLOAD_HINT = (
     "Robomimic's datasets: `python -m robomimic.scripts.download_datasets --tasks lift --dataset_types ph "
     "--hdf5_types low_dim` (or the HuggingFace mirror robomimic/robomimic_datasets, v1.5/<task>/ph/low_dim_v15.hdf5), "
@@ -247,12 +249,12 @@ def load_dataset(cfg: DictConfig, path: Path, action_normalizer: ActionNormalize
 def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim: int,
                         observation_encoder: nn.Module | None = None,
                         device: torch.device | str = "cpu") -> tuple[nn.Module, nn.Module]:
-    """``(actor, loss_module)`` of the row ``cfg.algo.name``, on ``device``.
+    """``(actor, loss_module)`` of the row ``cfg.algo``, on ``device``.
 
-    Every diffusion row (:data:`DIFFUSION_ALGOS`) is a :class:`ContractiveDiffusionActor` with the
-    ``network.denoiser`` backbone (``residual_mlp``, ``dit`` or ``unet``, sized by ``network.*``) trained
-    by ``DBCLoss`` (gamma = ``loss.contraction_coef``); the rows differ in the settings their
-    ``algo/NAME.yaml`` sets. ``bc_gmm`` is robomimic's Gaussian-mixture policy (``gmm.*``) trained by
+    Every ``algo.loss: dbc`` row is a :class:`ContractiveDiffusionActor` with the ``network.denoiser``
+    backbone (``residual_mlp``, ``dit`` or ``unet``, sized by ``network.*``) trained by ``DBCLoss`` (gamma =
+    ``loss.contraction_coef``); the rows differ in the settings their ``algo/NAME.yaml`` sets. An
+    ``algo.loss: bc`` row (``bc_gmm``) is robomimic's Gaussian-mixture policy (``gmm.*``) trained by
     TorchRL's ``BCLoss`` (negative log-likelihood). Both read ``"observation"`` ``[B, obs_steps,
     obs_dim]`` (or ``observation_encoder``'s keys) and write ``"action"`` ``[B, *action_shape]``, with
     ``action_shape = (horizon, action_dim)`` in the normalised units [-1, 1]. The actor is moved to
@@ -260,13 +262,17 @@ def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim:
     """
     rb, net = cfg.replay_buffer, cfg.network
     obs_shape = None if observation_encoder is not None else (rb.obs_steps, obs_dim)
-    if cfg.algo.name == "bc_gmm":
+    spec = AlgoSpec.from_config(cfg.algo, family="imitation")
+    if spec.loss == "bc":
         gmm = cfg.gmm
         actor = make_gmm_actor(action_shape, obs_shape, obs_steps=rb.obs_steps, observation_encoder=observation_encoder,
                                num_modes=gmm.num_modes, hidden_dim=gmm.hidden_dim, num_layers=gmm.num_layers,
                                min_std=gmm.min_std, low_noise_eval=gmm.low_noise_eval, action_low=-1.0,
                                action_high=1.0).to(device)
         return actor, BCLoss(actor)
+    if spec.loss != "dbc":
+        raise ValueError(f"algo={spec.name}: algo.loss must be 'dbc' (diffusion actor) or 'bc' (Gaussian mixture), "
+                         f"got {spec.loss!r}")
     if net.denoiser == "dit":
         denoiser_kwargs = dict(net.dit)
     elif net.denoiser == "unet":
@@ -287,9 +293,9 @@ def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim:
     return actor, loss_module
 
 
-def loss_terms(cfg: DictConfig) -> tuple[str, ...]:
+def loss_terms(spec: AlgoSpec) -> tuple[str, ...]:
     """The entries of the loss module's output summed into the training loss; the first is the one reported."""
-    return ("loss_bc",) if cfg.algo.name in LIKELIHOOD_ALGOS else ("loss_diffusion", "loss_contraction")
+    return ("loss_bc",) if spec.loss == "bc" else ("loss_diffusion", "loss_contraction")
 
 
 def legacy_algo_name(config: dict) -> str:
@@ -301,18 +307,17 @@ def legacy_algo_name(config: dict) -> str:
 def upgrade_legacy_config(saved: dict, current: dict) -> dict:
     """A checkpoint's config from before ``algo=`` existed, with the keys added since at the values that
     reproduce what it ran, so that a resume compares the settings it had: DPM-Solver's log-SNR grid, the
-    unused UNet / GMM sizes, and the row's name: the current one for a diffusion row (that script trained
-    DBCLoss only, so every real difference shows in the other keys), else :func:`legacy_algo_name`.
-    Configs that have ``algo`` come back as they are."""
-    if "algo" in saved:
-        return saved
-    name = _get(current, "algo.name")
-    name = name if name in DIFFUSION_ALGOS else legacy_algo_name(saved)
-    saved = {**saved, "algo": {"name": name}, "network": {**saved.get("network", {})}}
-    saved["network"].setdefault("time_spacing", "logsnr")
-    saved["network"].setdefault("unet", _get(current, "network.unet"))
-    saved.setdefault("gmm", current.get("gmm"))
-    return saved
+    unused UNet / GMM sizes, and the row: the current one for a diffusion row (that script trained DBCLoss
+    only, so every real difference shows in the other keys), else :func:`legacy_algo_name`. Then
+    :func:`torchrl_cdp.runs.upgrade_saved_config` (keys added to every example since)."""
+    if "algo" not in saved:
+        diffusion = _get(current, "algo.actor") == "diffusion"
+        algo = dict(current["algo"]) if diffusion else {"name": legacy_algo_name(saved)}
+        saved = {**saved, "algo": algo, "network": {**saved.get("network", {})}}
+        saved["network"].setdefault("time_spacing", "logsnr")
+        saved["network"].setdefault("unet", _get(current, "network.unet"))
+        saved.setdefault("gmm", current.get("gmm"))
+    return upgrade_saved_config(saved, current)
 
 
 # --- evaluation -------------------------------------------------------------------------------------------
@@ -359,56 +364,14 @@ def evaluate(policy, env, cfg, step, procs, num_episodes, diagnostic) -> tuple[d
                    "eval/episode_length": float(totals[3] / totals[1]), "eval/num_episodes": float(totals[1]),
                    "eval/wall_time_s": result["wall_time_s"]}
         if diagnostic is not None and procs.main:
-            # median over dataset windows x 4 noises of the largest singular value of d a0 / d a1 through the solver
-            num_noises = 4
-            generator = torch.Generator(device=actor.action_low.device).manual_seed(step)
-            noise = torch.randn(diagnostic.batch_size[0] * num_noises, actor.action_numel, generator=generator,
-                                device=actor.action_low.device)
-            obs = actor.read_observation(diagnostic)
-
-            def sample(z):  # the same noise at every call: DDPM's per-step draws too (the map must be deterministic)
-                steps_noise = torch.Generator(device=z.device).manual_seed(step)
-                return actor.sample(obs, noise=z, num_samples=num_noises, generator=steps_noise).reshape(z.shape)
-
-            sensitivity = sampler_sensitivity(sample, noise)
-            metrics["eval/sampler_sensitivity"] = float(sensitivity.median())
+            # over dataset windows; DDPM's per-step draws the same at every call (the map must be deterministic)
+            metrics["eval/sampler_sensitivity"] = median_sampler_sensitivity(
+                actor, actor.read_observation(diagnostic), diagnostic.batch_size[0], seed=step, step_noise_seed=step)
     finally:
         if diffusion:
             actor.temperature = 1.0
         set_rng_state(rng)
     return metrics, result["num_episodes"]
-
-
-def plot_history(history: dict, path: Path, title: str) -> None:
-    """Success rate, losses and contraction metrics over training, one panel each."""
-    panels = [
-        ("success rate", ["eval/success_rate"]),
-        ("loss_diffusion (loss_bc: BC-GMM's NLL)", ["train/loss_diffusion", "train/loss_bc"]),
-        ("loss_contraction", ["train/loss_contraction"]),
-        ("lambda_max (training batch)", ["train/lambda_max"]),
-        ("sampler sensitivity |da0/da1| (EMA actor)", ["eval/sampler_sensitivity"]),
-        ("episode length", ["eval/episode_length"]),
-    ]
-    fig, axes = plt.subplots(2, 3, figsize=(14, 7))
-    for ax, (label, names) in zip(axes.flat, panels):
-        drawn = False
-        for name in names:
-            rows = history.get(name)
-            if rows:
-                steps, values = zip(*rows)
-                ax.plot(steps, values, marker="o" if name.startswith("eval/") else None, ms=3)
-                drawn = True
-        if not drawn:
-            ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes, color="gray")
-        ax.set_title(label, fontsize=10)
-        ax.set_xlabel("gradient step")
-        ax.grid(alpha=0.3)
-    fig.suptitle(title)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
 
 
 # --- config and run-folder helpers ------------------------------------------------------------------------
@@ -433,20 +396,16 @@ def digest(module: nn.Module) -> str:
     return hasher.hexdigest()
 
 
-def check_config(cfg: DictConfig, procs: Processes) -> None:
-    """Settings that cannot work, named before any data is read or network built."""
-    algo = _get(cfg, "algo.name")
-    if algo not in ALGOS:
-        raise ValueError(f"algo.name must be one of {list(ALGOS)} (algo=NAME picks examples/imitation/algo/NAME.yaml), "
-                         f"got {algo!r}")
-    if algo in LIKELIHOOD_ALGOS and cfg.loss.contraction_coef != 0:
-        raise ValueError(f"algo={algo} has no diffusion sampler to contract: loss.contraction_coef must be 0, got "
-                         f"{cfg.loss.contraction_coef} (the contraction term belongs to the diffusion rows "
-                         f"{list(DIFFUSION_ALGOS)})")
-    if algo in BASELINE_OF and cfg.loss.contraction_coef == 0:
-        warnings.warn(f"algo={algo} with loss.contraction_coef=0 trains {BASELINE_OF[algo]} but records the run as "
-                      f"{algo}: select algo={BASELINE_OF[algo]} (e.g. a sweep algo={BASELINE_OF[algo]},{algo}) so that "
-                      "tables label it as the baseline", stacklevel=2)
+def algo_spec(cfg: DictConfig) -> AlgoSpec:
+    """The row of ``algo/<name>.yaml`` (picked by ``algo=<name>``), checked against gamma."""
+    spec = resolve_algo(cfg.algo, Path(__file__).parent / "algo", "imitation")
+    spec.check_coef(float(cfg.loss.contraction_coef), "loss.contraction_coef")
+    return spec
+
+
+def check_config(cfg: DictConfig, procs: Processes) -> AlgoSpec:
+    """Settings that cannot work, named before any data is read or network built; the row's spec."""
+    spec = algo_spec(cfg)
     rb = cfg.replay_buffer
     if cfg.obs not in ("lowdim", "image"):
         raise ValueError(f"obs must be 'lowdim' or 'image', got {cfg.obs!r}")
@@ -469,6 +428,7 @@ def check_config(cfg: DictConfig, procs: Processes) -> None:
         raise ValueError(f"env.name must be one of {sorted(ROBOMIMIC_TASKS)} or null, got {cfg.env.name!r}")
     if cfg.obs == "image" and episodes:
         require_rendering("evaluating camera-image policies in robosuite")
+    return spec
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
@@ -485,10 +445,9 @@ def main(cfg: DictConfig) -> float | None:
 def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device) -> float | None:
     if cfg.network.num_threads:
         torch.set_num_threads(cfg.network.num_threads)
-    check_config(cfg, procs)
-    algo, coef = cfg.algo.name, float(cfg.loss.contraction_coef)
-    diffusion = algo in DIFFUSION_ALGOS
-    terms = loss_terms(cfg)
+    spec = check_config(cfg, procs)
+    coef = float(cfg.loss.contraction_coef)
+    terms = loss_terms(spec)
     rb_cfg = cfg.replay_buffer
 
     # --- run folder: rank 0's; a resume brings its checkpoint's folder, statistics and history ---
@@ -496,28 +455,14 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     run_dir = Path(procs.broadcast(str(own_dir)))
     if own_dir != run_dir and set(os.listdir(own_dir)) <= {".hydra", "dbc_cdp.log"}:
         shutil.rmtree(own_dir, ignore_errors=True)  # a rank whose clock gave another time-stamped folder
-    resume_path = CheckpointManager(run_dir / "checkpoints").resolve_resume(cfg.resume)  # the same on every rank
-    state = None
-    if resume_path is not None:
-        state = load_checkpoint(resume_path)
-        state["config"] = upgrade_legacy_config(state["config"], config)
-        run_dir = resume_path.parent.parent
-        changed = [key for key in config_differences(state["config"], config)
-                   if not any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_KEYS)]
-        if changed:
-            values = ", ".join(f"{k}: {_get(state['config'], k)!r} -> {_get(config, k)!r}" for k in changed)
-            raise ValueError(f"resume={cfg.resume!r}: the checkpoint {resume_path} was trained with other settings "
-                             f"({values}); resume with the same settings or start a new run")
-        if state["world_size"] != procs.world_size:
-            raise ValueError(f"resume={cfg.resume!r}: the checkpoint {resume_path} was trained by "
-                             f"{state['world_size']} process(es), this job has {procs.world_size}: each process's "
-                             "sample stream continues exactly only with the same number of processes")
-    manager = CheckpointManager(run_dir / "checkpoints", keep_last=cfg.logger.keep_checkpoints)
-
-    # the same seed everywhere first: every process builds the same initial networks
-    random.seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    torch.manual_seed(cfg.seed)
+    run = open_run_folder(run_dir, cfg.resume, config, resumable_keys=RESUMABLE_KEYS,  # the same on every rank
+                          keep_checkpoints=cfg.logger.keep_checkpoints, upgrade_config=upgrade_legacy_config)
+    state = run.state
+    if state is not None and state["world_size"] != procs.world_size:
+        raise ValueError(f"resume={cfg.resume!r}: the checkpoint {run.resume_path} was trained by "
+                         f"{state['world_size']} process(es), this job has {procs.world_size}: each process's "
+                         "sample stream continues exactly only with the same number of processes")
+    seed_everything(cfg.seed)  # the same seed everywhere first: every process builds the same initial networks
 
     # --- data: robomimic demos -> data_fraction, action noise -> windows of normalised observations / actions ---
     path = dataset_file(cfg, procs)
@@ -531,7 +476,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     sample_generator = torch.Generator().manual_seed(process_seed(cfg.seed, procs.rank))
     replay_buffer.set_rng(sample_generator)
     diagnostic = None
-    if diffusion and cfg.logger.diagnostic_states and cfg.logger.eval_episodes:  # the sampler's sensitivity
+    if spec.diffusion and cfg.logger.diagnostic_states and cfg.logger.eval_episodes:  # the sampler's sensitivity
         windows = EpisodeWindowTransform(dataset.data, obs_steps=rb_cfg.obs_steps, horizon=rb_cfg.horizon,
                                          obs_keys=("observation", *dataset.image_keys),
                                          observation_normalizer=obs_stats, device=device)
@@ -575,66 +520,50 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     def lr_factor(step: int) -> float:
         factor = min(1.0, (step + 1) / warmup) if warmup else 1.0
         if cfg.optim.lr_schedule == "cosine":
-            factor *= 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
+            factor *= cosine_decay(step, total_steps)
         return factor
 
     scheduler = LambdaLR(optimizer, lr_factor)
 
-    # --- logger, history, restored state ---
+    # --- logger, history, log accumulator, restored state ---
     exp_name = state["exp_name"] if state is not None else (
-        cfg.logger.exp_name or f"{algo}_{_slug(cfg.dataset)}_{cfg.obs}_seed{cfg.seed}")
-    step, history = 0, {}
+        cfg.logger.exp_name or f"{spec.name}_{_slug(cfg.dataset)}_{cfg.obs}_seed{cfg.seed}")
+    step, accumulator = 0, LogAccumulator()
     if state is not None:
         load_state_into(state, loss=loss_module, ema=ema, optimizer=optimizer, scheduler=scheduler)
-        step, history = state["step"], {k: [tuple(r) for r in v] for k, v in state["history"].items()}
-        if procs.main:
-            print(f"resuming from {resume_path} at step {step}")
-            truncate_scalars(run_dir / "logs", step)  # rows a killed run logged after its last checkpoint
-    logger = None
-    if cfg.logger.backend and procs.main:
-        saved_logger = state.get("logger") if state is not None else None
-        logger = get_logger(
-            cfg.logger.backend, logger_name=str(run_dir / "logs"), experiment_name=exp_name,
-            # a resumed W&B run continues the same run id; CSV and TensorBoard append to the same folder
-            state_dict=saved_logger if cfg.logger.backend == "wandb" and saved_logger else None,
-            wandb_kwargs={"project": cfg.logger.project_name, "group": cfg.logger.group_name,
-                          "mode": cfg.logger.mode, "config": config})
+        step = state["step"]
+        run.resumed(step, main=procs.main)
+    logger = make_logger(cfg.logger, run.path, exp_name, config, state) if procs.main else None
+    history = MetricHistory(logger, state["history"] if state is not None else None)
     # from here on each process draws its own stream (batches, diffusion times and noise, crops)
     if state is not None:
         mine = state["process_states"][procs.rank]
         sample_generator.set_state(mine["sample_generator"])
+        if "log_accumulator" in mine:  # checkpoints made before it was saved restart the sums
+            accumulator.load_state_dict(mine["log_accumulator"])
         set_rng_state(mine["rng"])  # last, so that nothing above shifts the draws that follow
     else:
-        seed = process_seed(cfg.seed, procs.rank)
-        random.seed(seed)
-        np.random.seed(seed)
-        torch.manual_seed(seed)
+        seed_everything(process_seed(cfg.seed, procs.rank))
     # gradients are averaged over the processes in backward (gloo on CPU, nccl on CUDA)
     train_module = loss_module if procs.world_size == 1 else DistributedDataParallel(
         loss_module, device_ids=[device.index] if device.type == "cuda" else None)
 
-    def log(metrics: dict[str, float]) -> None:
-        for name, value in metrics.items():
-            history.setdefault(name, []).append((step, float(value)))
-            if logger is not None:
-                logger.log_scalar(name, float(value), step=step)
-
     def save_checkpoint() -> None:
-        # every process's random streams travel in rank 0's checkpoint, so each continues exactly
-        streams = procs.gather({"rng": get_rng_state(), "sample_generator": sample_generator.get_state()})
+        # every process's random streams and log sums travel in rank 0's checkpoint, so each continues exactly
+        streams = procs.gather({"rng": get_rng_state(), "sample_generator": sample_generator.get_state(),
+                                "log_accumulator": accumulator.state_dict()})
         if procs.main:
-            manager.save(step, {
+            run.manager.save(step, {
                 **state_of(loss=loss_module, ema=ema, optimizer=optimizer, scheduler=scheduler),
-                "step": step, "world_size": procs.world_size, "process_states": streams, "config": config,
+                **run_checkpoint_entries(step, config, exp_name, history, logger),
+                "world_size": procs.world_size, "process_states": streams,
                 "obs_stats": obs_stats.state_dict(), "action_normalizer": action_normalizer.state_dict(),
-                "exp_name": exp_name, "history": {k: [list(r) for r in v] for k, v in history.items()},
-                "logger": logger.state_dict() if logger is not None else None,
             })
 
     # --- training loop ---
-    start_step, start_time, session_train_time = step, time.perf_counter(), 0.0
-    postfix, sums, count, train_time = {}, None, 0, 0.0
+    start_step, start_time, session_train_time, postfix = step, time.perf_counter(), 0.0, {}
     local_loss, episodes_run = None, []  # this process's own numbers, for its digest under torchrun
+    curves, title = run.path / "training_curves.png", f"{exp_name} ({path.name})"
     progress = tqdm(total=total_steps, initial=step, desc=exp_name, dynamic_ncols=True,
                     disable=not (cfg.logger.progress_bar and procs.main))
     while step < total_steps:
@@ -647,32 +576,30 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
         step += 1
         if procs.main:  # the EMA lives on rank 0; the others receive it before each evaluation
             ema.update()
-        loss_td = loss_td.detach()
-        sums = loss_td if sums is None else sums + loss_td
-        count += 1
-        train_time += time.perf_counter() - tic
+        accumulator.add(loss_td.detach(), time.perf_counter() - tic)
         progress.update(1)
 
-        if step % cfg.logger.log_interval == 0 or step == total_steps:
+        if due(step, cfg.logger.log_interval, total_steps):
+            sums, count = accumulator.sums, accumulator.count
             names = sorted(k for k in sums.keys() if not (coef == 0 and k in CONTRACTION_ONLY))
             local_loss = float(sums[terms[0]]) / count
             means = procs.sum(torch.stack([sums[k] for k in names]).double().cpu()) / (count * procs.world_size)
-            log({**{f"train/{k}": float(v) for k, v in zip(names, means)}, "train/lr": scheduler.get_last_lr()[0],
-                 "train/steps_per_s": count / train_time})
+            history.log(step, {**{f"train/{k}": float(v) for k, v in zip(names, means)},
+                               "train/lr": scheduler.get_last_lr()[0], "train/steps_per_s": accumulator.steps_per_s()})
             postfix["loss"] = f"{float(means[names.index(terms[0])]):.3g}"
             progress.set_postfix(postfix)
-            session_train_time += train_time
-            sums, count, train_time = None, 0, 0.0
-        if cfg.logger.eval_episodes and (step % cfg.logger.eval_iter == 0 or step == total_steps):
+            session_train_time += accumulator.train_time
+            accumulator.reset()
+        if cfg.logger.eval_episodes and due(step, cfg.logger.eval_iter, total_steps):
             procs.broadcast_module(ema.module)
             metrics, episodes = evaluate(policy, eval_env, cfg, step, procs, shares[procs.rank], diagnostic)
             episodes_run.append(episodes)
-            log(metrics)
+            history.log(step, metrics)
             postfix["success"] = f"{metrics['eval/success_rate']:.2f}"
             progress.set_postfix(postfix)
             if procs.main:
-                plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({path.name})")
-        if step % cfg.logger.checkpoint_interval == 0 or step == total_steps:
+                plot_history(history.rows, curves, title, PANELS)
+        if due(step, cfg.logger.checkpoint_interval, total_steps):
             save_checkpoint()
     progress.close()
 
@@ -680,32 +607,28 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     wall_time = time.perf_counter() - start_time
     steps_this_session = step - start_step
     if procs.world_size > 1:
-        (run_dir / "ranks").mkdir(parents=True, exist_ok=True)
+        (run.path / "ranks").mkdir(parents=True, exist_ok=True)
         # the EMA of ranks > 0 is the copy received at the last evaluation (rank 0 alone updates it)
         record = {"rank": procs.rank, "world_size": procs.world_size, "step": step,
                   "params_sha256": digest(actor), "ema_sha256": digest(ema.module),
                   "eval_episodes_share": shares[procs.rank], "eval_episodes_run": episodes_run,
                   # the last logged interval: this process's own batches, and the mean over the processes
-                  f"local_{terms[0]}": local_loss,
-                  f"mean_{terms[0]}": history.get(f"train/{terms[0]}", [(0, None)])[-1][1]}
-        (run_dir / "ranks" / f"rank{procs.rank}.json").write_text(json.dumps(record, indent=2) + "\n")
-    final = {name: rows[-1][1] for name, rows in history.items() if name.startswith("eval/") and rows}
+                  f"local_{terms[0]}": local_loss, f"mean_{terms[0]}": history.last(f"train/{terms[0]}")}
+        (run.path / "ranks" / f"rank{procs.rank}.json").write_text(json.dumps(record, indent=2) + "\n")
+    final = history.final_eval()
     if procs.main:
-        if not (run_dir / "training_curves.png").exists():  # resumed at the last step, or no evaluation
-            plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({path.name})")
-        summary = {
-            "algo": algo, "dataset": str(cfg.dataset), "dataset_file": str(path),
+        if not curves.exists():  # resumed at the last step, or no evaluation
+            plot_history(history.rows, curves, title, PANELS)
+        write_summary(run.path, exp_name, {
+            "algo": spec.name, "dataset": str(cfg.dataset), "dataset_file": str(path),
             "env_name": (dataset.env_args or {}).get("env_name"),
-            "obs": cfg.obs, "denoiser": cfg.network.denoiser if diffusion else None, "contraction_coef": coef,
+            "obs": cfg.obs, "denoiser": cfg.network.denoiser if spec.diffusion else None, "contraction_coef": coef,
             "seed": cfg.seed,
             "world_size": procs.world_size, "num_demos": len(dataset.demos), "num_samples": len(dataset),
             "gradient_steps": step, "steps_this_session": steps_this_session, "wall_time_s": wall_time,
             "train_steps_per_s": steps_this_session / session_train_time if session_train_time else None,
             "final": final,
-        }
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        print(f"{exp_name}: {step} steps in {wall_time:.0f} s; final " +
-              ", ".join(f"{k.split('/')[1]} {v:.3g}" for k, v in final.items()))
+        })
     if eval_env is not None:
         eval_env.close()
     if logger is not None:

@@ -24,9 +24,6 @@ A run folder (``hydra.run.dir``) holds ``logs/<exp_name>/scalars/*.csv`` (CSV ba
 from __future__ import annotations
 
 import fcntl
-import json
-import math
-import random
 import re
 import time
 import warnings
@@ -34,33 +31,18 @@ from pathlib import Path
 from typing import NamedTuple
 
 import hydra
-import matplotlib
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import CudaGraphModule
+from torch.optim.lr_scheduler import LambdaLR
+from torchrl.envs.utils import ExplorationType
+from torchrl.objectives import BCLoss, IQLLoss, SoftUpdate, ValueEstimators, group_optimizers
+from tqdm.auto import tqdm
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
-from tensordict.nn import CudaGraphModule  # noqa: E402
-from torch.optim.lr_scheduler import LambdaLR  # noqa: E402
-from torchrl.envs.utils import ExplorationType  # noqa: E402
-from torchrl.objectives import BCLoss, IQLLoss, SoftUpdate, ValueEstimators, group_optimizers  # noqa: E402
-from torchrl.record.loggers import get_logger  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
-
-from torchrl_cdp import ContractiveDiffusionActor, EDPLoss, QSelectionActor, make_qvalue_network  # noqa: E402
-from torchrl_cdp.checkpoint import (  # noqa: E402
-    CheckpointManager,
-    get_rng_state,
-    load_checkpoint,
-    load_state_into,
-    set_rng_state,
-    state_of,
-)
-from torchrl_cdp.contraction import sampler_sensitivity  # noqa: E402
-from torchrl_cdp.diffusion import make_schedule  # noqa: E402
-from torchrl_cdp.data import (  # noqa: E402
+from torchrl_cdp import ContractiveDiffusionActor, EDPLoss, QSelectionActor, make_qvalue_network
+from torchrl_cdp.checkpoint import get_rng_state, load_state_into, set_rng_state, state_of
+from torchrl_cdp.data import (
     ObservationNormStats,
     add_action_noise,
     datasets_root,
@@ -71,38 +53,40 @@ from torchrl_cdp.data import (  # noqa: E402
     normalize_observations,
     prepare_transitions,
 )
-from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores  # noqa: E402
-from torchrl_cdp.modules.idql import IDQLSelectionActor, make_value_network  # noqa: E402
-from torchrl_cdp.modules.offline_baselines import make_bc_actor, make_iql_actor  # noqa: E402
-from torchrl_cdp.objectives.idql import IDQLLoss  # noqa: E402
-from torchrl_cdp.training import config_differences, truncate_scalars  # noqa: E402
-from torchrl_cdp.training import config_value as _get  # noqa: E402
+from torchrl_cdp.diffusion import make_schedule
+from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores
+from torchrl_cdp.modules.idql import IDQLSelectionActor, make_value_network
+from torchrl_cdp.modules.offline_baselines import make_bc_actor, make_iql_actor
+from torchrl_cdp.objectives.idql import IDQLLoss
+from torchrl_cdp.runs import (
+    CONTRACTION_ONLY,
+    AlgoSpec,
+    LogAccumulator,
+    MetricHistory,
+    cosine_decay,
+    due,
+    make_logger,
+    median_sampler_sensitivity,
+    open_run_folder,
+    plot_history,
+    resolve_algo,
+    run_checkpoint_entries,
+    seed_everything,
+    upgrade_saved_config,
+    write_summary,
+)
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
 RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "compile.", "network.device", "network.num_threads",
                   "env.serial", "replay_buffer.root")
-# metrics without meaning when contraction_coef is 0 (the loss returns NaN for them)
-CONTRACTION_ONLY = ("lambda_max", "contraction_violation")
-# the rows of the paper's Table 1, in its order; the diffusion ones have a sampler to contract and to measure
-ALGOS = ("bc", "iql", "dql", "edp", "idql", "cdp")
-DIFFUSION_ALGOS = ("dql", "edp", "idql", "cdp")
-
-
-def run_label(cfg: DictConfig) -> str:
-    """The algorithm a run is reported as: ``algo.name``, except that EDP and CDP are one algorithm told
-    apart by the coefficient (``algo=cdp loss.contraction_coef=0`` is an EDP run, as runs made before the
-    ``algo`` switch, which sweep ``loss.contraction_coef=0,<gamma>``). Raises on an unknown name and on a
-    contraction term asked of an algorithm without a diffusion sampler."""
-    name = OmegaConf.select(cfg, "algo.name")
-    if name not in ALGOS:
-        raise ValueError(f"algo.name must be one of {list(ALGOS)} (pick one with algo=<name>), got {name!r}")
-    coef = float(cfg.loss.contraction_coef)
-    if name not in DIFFUSION_ALGOS and coef != 0:
-        raise ValueError(f"algo={name} has no diffusion sampler to contract: loss.contraction_coef must be 0, got "
-                         f"{coef}; the contraction term goes on {', '.join(DIFFUSION_ALGOS)}")
-    if name in ("edp", "cdp"):
-        return "cdp" if coef > 0 else "edp"
-    return name
+# the panels of training_curves.png: (title, metrics drawn in it)
+PANELS = (
+    ("success rate", ["eval/success_rate"]),
+    ("lambda_max (training batch)", ["train/lambda_max"]),
+    ("loss_contraction", ["train/loss_contraction"]),
+    ("Q and V", ["train/q_mean", "train/state_action_value", "train/target_value", "train/state_value"]),
+    ("sampler sensitivity |da0/da1| (EMA actor)", ["eval/sampler_sensitivity"]),
+)
 
 
 def load_transitions(cfg: DictConfig):
@@ -158,56 +142,17 @@ def evaluate(agent: "Agent", env, cfg, step, ref, diagnostic_obs) -> dict[str, f
     if "tasks_completed_mean" in result:
         metrics["eval/tasks_completed"] = result["tasks_completed_mean"]
     if diagnostic_obs is not None and actor is not None:
-        # median over states x 4 noises of the largest singular value of d a0 / d a1 through the solver;
-        # DDPM (dql, idql) along one draw of its step noises, the same in every call (a fresh seeded generator)
-        num_noises, device = 4, diagnostic_obs.device
-        generator = torch.Generator(device=device).manual_seed(step)
-        noise = torch.randn(len(diagnostic_obs) * num_noises, actor.action_numel, generator=generator, device=device)
-
-        def sample(z):
-            step_noise = torch.Generator(device=device).manual_seed(step + 1)
-            return actor.sample(diagnostic_obs, noise=z, num_samples=num_noises, generator=step_noise).reshape(z.shape)
-
+        # DDPM (dql, idql) along one draw of its step noises, the same in every call
         with agent.loss.target_actor_network_params.to_module(actor):
-            sensitivity = sampler_sensitivity(sample, noise)
-        metrics["eval/sampler_sensitivity"] = float(sensitivity.median())
+            metrics["eval/sampler_sensitivity"] = median_sampler_sensitivity(
+                actor, diagnostic_obs, len(diagnostic_obs), seed=step, step_noise_seed=step + 1)
     return metrics
 
 
-def plot_history(history: dict, path: Path, title: str) -> None:
-    """Score and contraction metrics over training, one panel each ("not logged" where the algorithm has none)."""
-    score = "eval/normalized_score" if "eval/normalized_score" in history else "eval/return"
-    panels = [
-        (score.split("/")[1].replace("_", " "), [score]),
-        ("success rate", ["eval/success_rate"]),
-        ("lambda_max (training batch)", ["train/lambda_max"]),
-        ("loss_contraction", ["train/loss_contraction"]),
-        ("Q and V", ["train/q_mean", "train/state_action_value", "train/target_value", "train/state_value"]),
-        ("sampler sensitivity |da0/da1| (EMA actor)", ["eval/sampler_sensitivity"]),
-    ]
-    fig, axes = plt.subplots(2, 3, figsize=(14, 7))
-    for ax, (label, names) in zip(axes.flat, panels):
-        drawn = False
-        for name in names:
-            rows = history.get(name)
-            if rows:
-                steps, values = zip(*rows)
-                ax.plot(steps, values, marker="o" if name.startswith("eval/") else None, ms=3,
-                        label=name.split("/")[1])
-                drawn = True
-        if not drawn:
-            ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes, color="gray")
-        elif len(names) > 1:
-            ax.legend(fontsize=8)
-        ax.set_title(label, fontsize=10)
-        ax.set_xlabel("gradient step")
-        ax.grid(alpha=0.3)
-    fig.suptitle(title)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+def plot_curves(history: MetricHistory, path: Path, title: str) -> None:
+    """The score (normalized score, else return) and :data:`PANELS` over training."""
+    score = "eval/normalized_score" if "eval/normalized_score" in history.rows else "eval/return"
+    plot_history(history.rows, path, title, [(score.split("/")[1].replace("_", " "), [score]), *PANELS])
 
 
 class Agent(NamedTuple):
@@ -308,7 +253,19 @@ def build_bc(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
                  ExplorationType.DETERMINISTIC)
 
 
-BUILDERS = {"bc": build_bc, "iql": build_iql, "dql": build_edp, "edp": build_edp, "idql": build_idql, "cdp": build_edp}
+# algo.loss -> the builder of that loss's networks, optimiser groups and evaluation policy; a new row is an
+# algo/<name>.yaml naming its loss here (and a builder when the loss is new)
+BUILDERS = {"bc": build_bc, "iql": build_iql, "edp": build_edp, "idql": build_idql}
+
+
+def algo_spec(cfg: DictConfig) -> AlgoSpec:
+    """The algorithm of ``algo/<name>.yaml`` (picked by ``algo=<name>``), checked against gamma before any work."""
+    spec = resolve_algo(cfg.algo, Path(__file__).parent / "algo", "offline")
+    if spec.loss not in BUILDERS:
+        raise ValueError(f"algo={spec.name}: algo.loss={spec.loss!r} has no builder in this script; expected one "
+                         f"of {sorted(BUILDERS)}")
+    spec.check_coef(float(cfg.loss.contraction_coef), "loss.contraction_coef")
+    return spec
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
@@ -317,28 +274,14 @@ def main(cfg: DictConfig) -> float | None:
     device = torch.device(cfg.network.device or ("cuda:0" if torch.cuda.is_available() else "cpu"))
     if cfg.network.num_threads:
         torch.set_num_threads(cfg.network.num_threads)
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
     coef = float(cfg.loss.contraction_coef)
-    label = run_label(cfg)  # the algorithm, checked before any work
-    diffusion = cfg.algo.name in DIFFUSION_ALGOS
+    spec = algo_spec(cfg)
 
-    # --- resume: a checkpoint brings its run folder, observation statistics and history ---
-    resume_path = CheckpointManager(run_dir / "checkpoints").resolve_resume(cfg.resume)
-    state = None
-    if resume_path is not None:
-        state = load_checkpoint(resume_path)
-        run_dir = resume_path.parent.parent
-        changed = [key for key in config_differences(state["config"], config)
-                   if not any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUMABLE_KEYS)]
-        if changed:
-            values = ", ".join(f"{k}: {_get(state['config'], k)!r} -> {_get(config, k)!r}" for k in changed)
-            raise ValueError(f"resume={cfg.resume!r}: the checkpoint {resume_path} was trained with other settings "
-                             f"({values}); resume with the same settings or start a new run")
-    manager = CheckpointManager(run_dir / "checkpoints", keep_last=cfg.logger.keep_checkpoints)
-
-    random.seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    torch.manual_seed(cfg.seed)
+    # --- run folder: a resumed checkpoint brings its folder, observation statistics and history ---
+    run = open_run_folder(HydraConfig.get().runtime.output_dir, cfg.resume, config, resumable_keys=RESUMABLE_KEYS,
+                          keep_checkpoints=cfg.logger.keep_checkpoints, upgrade_config=upgrade_saved_config)
+    state = run.state
+    seed_everything(cfg.seed)
 
     # --- data: transitions -> data_fraction, reward scaling -> action noise -> normalised observations ---
     transitions, dataset_name, eval_source = load_transitions(cfg)
@@ -368,12 +311,12 @@ def main(cfg: DictConfig) -> float | None:
     if ref is None and cfg.env.name:
         ref = reference_scores(cfg.env.name)
     diagnostic_obs = None
-    if cfg.logger.diagnostic_states and diffusion:
+    if cfg.logger.diagnostic_states and spec.diffusion:
         pick = torch.randperm(len(transitions), generator=torch.Generator().manual_seed(cfg.seed))
         diagnostic_obs = transitions["observation"][pick[: cfg.logger.diagnostic_states]].to(device)
 
     # --- the algorithm: networks, loss, optimiser groups, target updater, evaluation policy ---
-    agent = BUILDERS[cfg.algo.name](cfg, obs_dim, action_dim, action_spec, device)
+    agent = BUILDERS[spec.loss](cfg, obs_dim, action_dim, action_spec, device)
     loss_module = agent.loss
 
     # --- optimiser: Adam per network; the actor's lr (and EDP's critic's) decays with a cosine to 0 at the end ---
@@ -382,46 +325,30 @@ def main(cfg: DictConfig) -> float | None:
     optimizer = group_optimizers(*[torch.optim.Adam(params.parameters(), lr=lr, fused=True)
                                    for params, lr, _ in agent.optim_groups])
     total_steps = cfg.optim.gradient_steps
+    scheduler = LambdaLR(optimizer, [(lambda step: cosine_decay(step, total_steps)) if decays else (lambda step: 1.0)
+                                     for _, _, decays in agent.optim_groups])
 
-    def cosine(step):  # closed form in the step, so resuming with more gradient_steps stretches the schedule
-        return 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
-
-    scheduler = LambdaLR(optimizer, [cosine if decays else (lambda step: 1.0) for _, _, decays in agent.optim_groups])
-
-    # --- logger, history, restored state ---
+    # --- logger, history, log accumulator, restored state ---
     exp_name = state["exp_name"] if state is not None else (
-        cfg.logger.exp_name or f"{label}_{_slug(cfg.dataset)}_seed{cfg.seed}")
-    step, history = 0, {}
+        cfg.logger.exp_name or f"{spec.name}_{_slug(cfg.dataset)}_seed{cfg.seed}")
+    step, accumulator = 0, LogAccumulator()
     if state is not None:
         load_state_into(state, loss=loss_module, optimizer=optimizer, scheduler=scheduler,
                         sample_generator=sample_generator)
-        step, history = state["step"], {k: [tuple(r) for r in v] for k, v in state["history"].items()}
-        print(f"resuming from {resume_path} at step {step}")
-        truncate_scalars(run_dir / "logs", step)  # rows a killed run logged after its last checkpoint
-    logger = None
-    if cfg.logger.backend:
-        saved_logger = state.get("logger") if state is not None else None
-        logger = get_logger(
-            cfg.logger.backend, logger_name=str(run_dir / "logs"), experiment_name=exp_name,
-            # a resumed W&B run continues the same run id; CSV and TensorBoard append to the same folder
-            state_dict=saved_logger if cfg.logger.backend == "wandb" and saved_logger else None,
-            wandb_kwargs={"project": cfg.logger.project_name, "group": cfg.logger.group_name,
-                          "mode": cfg.logger.mode, "config": config})
+        step = state["step"]
+        if "log_accumulator" in state:  # checkpoints made before it was saved restart the sums
+            accumulator.load_state_dict(state["log_accumulator"])
+        run.resumed(step)
+    logger = make_logger(cfg.logger, run.path, exp_name, config, state)
+    history = MetricHistory(logger, state["history"] if state is not None else None)
     if state is not None:
         set_rng_state(state["rng"])  # last, so that nothing above shifts the draws that follow
 
-    def log(metrics: dict[str, float]) -> None:
-        for name, value in metrics.items():
-            history.setdefault(name, []).append((step, float(value)))
-            if logger is not None:
-                logger.log_scalar(name, float(value), step=step)
-
     def save_checkpoint() -> None:
-        manager.save(step, {
+        run.manager.save(step, {
             **state_of(loss=loss_module, optimizer=optimizer, scheduler=scheduler, sample_generator=sample_generator),
-            "step": step, "rng": get_rng_state(), "obs_stats": obs_stats.state_dict(), "config": config,
-            "exp_name": exp_name, "history": {k: [list(r) for r in v] for k, v in history.items()},
-            "logger": logger.state_dict() if logger is not None else None,
+            **run_checkpoint_entries(step, config, exp_name, history, logger),
+            "rng": get_rng_state(), "obs_stats": obs_stats.state_dict(), "log_accumulator": accumulator.state_dict(),
         })
 
     # --- one gradient step on every network (targets and schedule are stepped outside) ---
@@ -448,14 +375,13 @@ def main(cfg: DictConfig) -> float | None:
     def update_targets() -> None:
         if agent.target_updater is not None and step % cfg.loss.ema_every == 0:
             agent.target_updater.step()
-        if diffusion and step < cfg.loss.ema_start:  # the EMA actor starts from the actor, as in Diffusion-QL
+        if spec.diffusion and step < cfg.loss.ema_start:  # the EMA actor starts from the actor, as in Diffusion-QL
             with torch.no_grad():
                 loss_module.target_actor_network_params.update_(loss_module.actor_network_params.detach())
 
     # --- training loop ---
-    start_step, start_time = step, time.perf_counter()
-    postfix = {}
-    sums, count, train_time = None, 0, 0.0
+    start_step, start_time, postfix = step, time.perf_counter(), {}
+    curves, title = run.path / "training_curves.png", f"{exp_name} ({dataset_name})"
     progress = tqdm(total=total_steps, initial=step, desc=exp_name, disable=not cfg.logger.progress_bar,
                     dynamic_ncols=True)
     while step < total_steps:
@@ -467,40 +393,35 @@ def main(cfg: DictConfig) -> float | None:
         step += 1
         update_targets()
         scheduler.step()
-        sums = loss_td.clone() if sums is None else sums + loss_td
-        count += 1
-        train_time += time.perf_counter() - tic
+        accumulator.add(loss_td, time.perf_counter() - tic)
         progress.update(1)
 
-        if step % cfg.logger.log_interval == 0 or step == total_steps:
-            means = {k: float(v) for k, v in (sums / count).items() if not (coef == 0 and k in CONTRACTION_ONLY)}
-            log({**{f"train/{k}": v for k, v in means.items()}, "train/lr": scheduler.get_last_lr()[0],
-                 "train/steps_per_s": count / train_time})
+        if due(step, cfg.logger.log_interval, total_steps):
+            means = accumulator.means(skip=CONTRACTION_ONLY if coef == 0 else ())
+            history.log(step, {**{f"train/{k}": v for k, v in means.items()}, "train/lr": scheduler.get_last_lr()[0],
+                               "train/steps_per_s": accumulator.steps_per_s()})
             postfix["loss"] = f"{sum(means[key] for key in agent.loss_keys):.3g}"
             progress.set_postfix(postfix)
-            sums, count, train_time = None, 0, 0.0
-        if step % cfg.logger.eval_iter == 0 or step == total_steps:
+            accumulator.reset()
+        if due(step, cfg.logger.eval_iter, total_steps):
             metrics = evaluate(agent, eval_env, cfg, step, ref, diagnostic_obs)
-            log(metrics)
+            history.log(step, metrics)
             postfix["score"] = f"{metrics.get('eval/normalized_score', metrics['eval/return']):.1f}"
             progress.set_postfix(postfix)
-            plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({dataset_name})")
-        if step % cfg.logger.checkpoint_interval == 0 or step == total_steps:
+            plot_curves(history, curves, title)
+        if due(step, cfg.logger.checkpoint_interval, total_steps):
             save_checkpoint()
     progress.close()
 
     # --- summary ---
     wall_time = time.perf_counter() - start_time
-    if not (run_dir / "training_curves.png").exists():  # resumed at the last step: nothing was plotted
-        plot_history(history, run_dir / "training_curves.png", f"{exp_name} ({dataset_name})")
-    final = {name: rows[-1][1] for name, rows in history.items() if name.startswith("eval/") and rows}
-    summary = {"algo": label, "dataset": str(cfg.dataset), "dataset_id": dataset_name, "contraction_coef": coef,
-               "seed": cfg.seed,
-               "gradient_steps": step, "steps_this_session": step - start_step, "wall_time_s": wall_time,
-               "final": final}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"{exp_name}: {step} steps in {wall_time:.0f} s; final " +
-          ", ".join(f"{k.split('/')[1]} {v:.3g}" for k, v in final.items()))
+    if not curves.exists():  # resumed at the last step: nothing was plotted
+        plot_curves(history, curves, title)
+    final = history.final_eval()
+    write_summary(run.path, exp_name, {
+        "algo": spec.name, "dataset": str(cfg.dataset), "dataset_id": dataset_name, "contraction_coef": coef,
+        "seed": cfg.seed, "gradient_steps": step, "steps_this_session": step - start_step, "wall_time_s": wall_time,
+        "final": final})
     eval_env.close()
     if logger is not None:
         logger.close()

@@ -2,5 +2,12 @@
 # CDP (the default): DBC's residual-MLP denoiser with the contraction term, gamma = loss.contraction_coef (0.01);
 # the base config.yaml is this row (an 8-step chunk, 4 executed, on CPU; DBC's MLP: 1 and 1).
 # Paper Table 2: the MLP counterpart of CDP-DiT / CDP-Unet (the project's CPU default).
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every field, not inherited)
   name: cdp
+  family: imitation
+  title: CDP
+  order: 8                # column of the paper's Table 2 (then the MLP pair)
+  loss: dbc
+  actor: diffusion
+  uses_contraction: true
+  baseline: dbc

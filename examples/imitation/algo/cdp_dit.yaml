@@ -3,7 +3,14 @@
 defaults:
   - dbc_dit
   - _self_
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every field, not inherited)
   name: cdp_dit
+  family: imitation
+  title: CDP-DiT
+  order: 5                # column of the paper's Table 2 (then the MLP pair)
+  loss: dbc
+  actor: diffusion
+  uses_contraction: true
+  baseline: dbc_dit
 loss:
   contraction_coef: 0.01  # config.yaml's default gamma (dbc_dit sets 0)

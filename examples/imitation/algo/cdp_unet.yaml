@@ -3,7 +3,14 @@
 defaults:
   - dp_unet
   - _self_
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every field, not inherited)
   name: cdp_unet
+  family: imitation
+  title: CDP-Unet
+  order: 6                # column of the paper's Table 2 (then the MLP pair)
+  loss: dbc
+  actor: diffusion
+  uses_contraction: true
+  baseline: dp_unet
 loss:
   contraction_coef: 0.01  # config.yaml's default gamma (dp_unet sets 0)

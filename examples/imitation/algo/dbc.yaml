@@ -3,7 +3,14 @@
 defaults:
   - cdp
   - _self_
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every field, not inherited)
   name: dbc
+  family: imitation
+  title: DBC
+  order: 7                # column of the paper's Table 2 (then the MLP pair)
+  loss: dbc
+  actor: diffusion
+  uses_contraction: false
+  baseline: null
 loss:
   contraction_coef: 0.0

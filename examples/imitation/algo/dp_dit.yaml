@@ -5,7 +5,14 @@
 defaults:
   - dp_unet
   - _self_
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every field, not inherited)
   name: dp_dit
+  family: imitation
+  title: DP-DiT
+  order: 2                # column of the paper's Table 2 (then the MLP pair)
+  loss: dbc
+  actor: diffusion
+  uses_contraction: false
+  baseline: null
 network:
   denoiser: dit

@@ -5,8 +5,15 @@
 # Chi et al. train a 100-step DDPM (squaredcos_cap_v2 betas, clipped samples) and sample it with 100 DDPM
 # steps in simulation. Nearest here: the cosine VP schedule in continuous time, ancestral DDPM steps on a grid
 # uniform in t (DDPM's uniform step grid), 100 of them, clipping the predicted clean action to [-1, 1].
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every field, not inherited)
   name: dp_unet
+  family: imitation
+  title: DP-Unet
+  order: 3                # column of the paper's Table 2 (then the MLP pair)
+  loss: dbc
+  actor: diffusion
+  uses_contraction: false
+  baseline: null
 network:
   denoiser: unet
   prediction: epsilon

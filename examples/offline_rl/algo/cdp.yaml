@@ -1,6 +1,13 @@
 # @package _global_
 # CDP (the default): EDP + the contraction term (gamma 0.1 here; sota-check: paper Table 6's gamma per task)
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec)
   name: cdp
+  family: offline
+  title: CDP
+  order: 6                # column of the paper's Table 1
+  loss: edp
+  actor: diffusion
+  uses_contraction: true
+  baseline: edp
 loss:
   contraction_coef: 0.1
