@@ -40,7 +40,7 @@ from torchrl_cdp.runs import load_algo_specs
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = {"offline": "examples/offline_rl/edp_cdp.py", "imitation": "examples/imitation/dbc_cdp.py"}
-ALGO_FOLDERS = {"offline": ROOT / "examples" / "offline_rl" / "algo", "imitation": ROOT / "examples" / "imitation" / "algo"}
+ALGO_FOLDERS = {family: ROOT / Path(script).parent / "algo" for family, script in SCRIPTS.items()}
 #: the data settings of a results grid (overrides of either example)
 SETTINGS = {
     "full": ("replay_buffer.data_fraction=1.0", "replay_buffer.action_noise=0.0"),

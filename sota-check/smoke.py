@@ -6,7 +6,7 @@
     python sota-check/smoke.py --check DIR [--steps N] [--require eval/normalized_score ...]
 
 The smoke mode runs the examples as the task scripts do (a Hydra multirun over two rows of the paper's
-tables: ``algo=edp,cdp`` offline, ``loss.contraction_coef=0,<gamma>`` for imitation) with tiny networks and a
+tables: ``algo=edp,cdp`` offline, ``algo=dbc,cdp`` for imitation) with tiny networks and a
 few gradient steps, then checks the logs and aggregates them: ``examples/offline_rl/edp_cdp.py`` on a
 2000-step PointMaze UMaze dataset generated in a temporary Minari folder (20 steps), and
 ``examples/imitation/dbc_cdp.py`` on 4 scripted Lift demos generated in a temporary folder (20 steps, short
@@ -52,7 +52,7 @@ BASELINE_SMOKE_OVERRIDES = [
 # a PointMaze run also reports a normalized score and a success rate
 SMOKE_REQUIRED = ["eval/normalized_score", "eval/success_rate"]
 IMITATION_SMOKE_OVERRIDES = [
-    "loss.contraction_coef=0,0.01", "seed=0", "replay_buffer.scripted_demos=4", "replay_buffer.batch_size=32",
+    "algo=dbc,cdp", "seed=0", "replay_buffer.scripted_demos=4", "replay_buffer.batch_size=32",
     f"optim.gradient_steps={SMOKE_STEPS}", "logger.log_interval=10", "logger.eval_iter=10",
     "logger.checkpoint_interval=10", "logger.eval_episodes=2", "logger.eval_envs=2", "env.max_episode_steps=20",
     "logger.diagnostic_states=4", "logger.progress_bar=false", "loss.contraction_batch_size=16", "loss.ema_start=5",

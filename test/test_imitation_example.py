@@ -210,6 +210,26 @@ def test_run_killed_mid_way_and_resumed_equals_an_uninterrupted_run(tmp_path, ro
 
 
 @pytest.mark.slow
+def test_resume_between_two_log_rows_logs_what_an_uninterrupted_run_logs(tmp_path, robomimic_root):
+    # a checkpoint every 15 steps, a log row every 10: the resumed row at step 20 averages steps 11-20, as the
+    # uninterrupted run's does (each process's log sums travel in the checkpoint's process_states)
+    common = ["seed=1", "optim.gradient_steps=40", "logger.log_interval=10", "logger.checkpoint_interval=15",
+              "logger.eval_episodes=0", "logger.keep_checkpoints=5"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    run_in_process([*common, f"hydra.run.dir={straight}"], straight, robomimic_root)
+    run_in_process([*common, f"hydra.run.dir={split}"], split, robomimic_root)
+    for step in (30, 40):  # as if killed after the checkpoint at step 15
+        (split / "checkpoints" / f"ckpt_{step:08d}.pt").unlink()
+    run_in_process([*common, f"hydra.run.dir={split}", "resume=true"], split, robomimic_root)
+    a, b = read_scalars(straight), read_scalars(split)
+    train = [name for name in a if name.startswith("train/") and name != "train/steps_per_s"]
+    assert {"train/loss_diffusion", "train/loss_contraction", "train/lambda_max"} <= set(train)
+    for name in train:
+        assert [step for step, _ in b[name]] == [10, 20, 30, 40], name
+        assert b[name] == a[name], name
+
+
+@pytest.mark.slow
 def test_data_parallel_under_torchrun_on_two_cpu_processes(tmp_path, robomimic_root):
     run_dir = tmp_path / "ddp"
     overrides = [f"hydra.run.dir={run_dir}", "optim.gradient_steps=20", "logger.log_interval=10",

@@ -1,9 +1,9 @@
 """examples/paper_tables.py on fake run folders (Hydra config + CSVLogger scalars, the layout of a real run):
 cells equal to hand-computed mean ± std over seeds, the paper's column order, labels of runs made before the
 `algo` switch, the error (or split) on runs that differ in other settings, the bold best, the average and time
-rows, the data rows, --last, the plot; real run folders under multirun/ when they exist; and the DRY_RUN commands
-of examples/{offline_rl,imitation}/baselines.sh (one per algo, with the right overrides, composing against the
-examples' `algo` config group once it exists)."""
+rows, the data rows, --last, the plot; real run folders under multirun/ when they exist; and the --dry-run
+commands of examples/run_grid.py (the results and baselines grids of both examples, with the right overrides,
+composing against the examples' `algo` config group)."""
 import importlib.util
 import os
 import shlex
@@ -285,8 +285,7 @@ def test_plot_writes_a_png(offline_runs, tmp_path, capsys):
 def test_real_run_folders_give_a_table(mode, folder, columns, capsys):
     root = ROOT / "multirun" / folder
     if not root.is_dir():
-        example = "offline_rl" if mode == "offline" else "imitation"
-        pytest.skip(f"no {root} here (made by examples/{example}/results.sh)")
+        pytest.skip(f"no {root} here (made by examples/run_grid.py {mode} results)")
     code, text, err = run_main([mode, root, "--metric", "score"], capsys)
     assert code == 0, err
     (table,) = tables(text)
@@ -301,11 +300,11 @@ def test_real_run_folders_give_a_table(mode, folder, columns, capsys):
     assert values and table[1][-1].strip("*") == cell(values, 1 if mode == "offline" else 2)
 
 
-# --- the baselines scripts (DRY_RUN) ---
+# --- the results / baselines driver (--dry-run) ---
 
-def dry_run(script, out, **env):
-    proc = subprocess.run(["bash", str(ROOT / script), str(out)], capture_output=True, text=True, timeout=60,
-                          env={**os.environ, "DRY_RUN": "1", "PYTHON": "python", **env})
+def dry_run(family, grid, out, *args):
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "run_grid.py"), family, grid, str(out), *args,
+                           "--dry-run", "--python", "python"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     return proc, [shlex.split(line) for line in proc.stdout.splitlines()]
 
 
@@ -314,74 +313,84 @@ def overrides(command):
 
 
 def composed(example: str, command: list[str]):
-    """The config the command's first job would run with (sweeps: their first value), or None while the
-    example has no `algo` config group yet."""
-    folder = ROOT / "examples" / example
-    if not (folder / "algo").is_dir():
-        return None
+    """The config the command's first job would run with (sweeps: their first value)."""
     from hydra import compose, initialize_config_dir
 
+    folder = ROOT / "examples" / example
     args = [a.split(",")[0] if "," in a else a for a in command[2:]
             if "=" in a and not a.startswith(("hydra.", "hydra/"))]
     with initialize_config_dir(str(folder), version_base="1.3"):
         return compose("config", overrides=args)
 
 
-def test_offline_baselines_dry_run(tmp_path):
+def test_offline_grids_dry_run(tmp_path):
     out = tmp_path / "out"
-    proc, commands = dry_run("examples/offline_rl/baselines.sh", out)
+    proc, commands = dry_run("offline", "baselines", out)
     assert proc.returncode == 0, proc.stderr
-    *train, table = commands
+    (train, table) = commands  # one multirun of every row of Table 1
     algos = ["bc", "iql", "dql", "edp", "idql", "cdp"]
-    assert [overrides(c)["algo"] for c in train] == algos  # one multirun per algo
-    for command, algo in zip(train, algos):
-        args = overrides(command)
-        assert command[:3] == ["python", "examples/offline_rl/edp_cdp.py", "-m"]
-        assert args["hydra/launcher"] == "joblib" and args["hydra.sweep.dir"] == f"{out}/{algo}"
-        assert args["dataset"] == "pointmaze/umaze,pointmaze/medium" and args["seed"] == "0,1,2"
-        assert (args["replay_buffer.data_fraction"], args["replay_buffer.action_noise"]) == ("1.0", "0.0")
-        assert args["logger.eval_iter"] == "3000"  # results.sh's evaluation, so EDP / CDP of its "full" fit in
-        assert "loss.contraction_coef" not in args  # the algo file sets it
-        cfg = composed("offline_rl", command)
-        if cfg is not None:
-            assert cfg.algo.name == algo and cfg.optim.gradient_steps == 3000
-            assert (float(cfg.loss.contraction_coef) > 0) == (algo == "cdp")
+    args = overrides(train)
+    assert train[:3] == ["python", "examples/offline_rl/edp_cdp.py", "-m"] and args["algo"] == ",".join(algos)
+    assert args["hydra/launcher"] == "joblib" and args["hydra.sweep.dir"] == f"{out}/full"
+    assert args["dataset"] == "pointmaze/umaze,pointmaze/medium" and args["seed"] == "0,1,2"
+    assert (args["replay_buffer.data_fraction"], args["replay_buffer.action_noise"]) == ("1.0", "0.0")
+    assert args["logger.eval_iter"] == "3000"  # the results grid's evaluation, so its EDP / CDP runs fit in
+    assert "loss.contraction_coef" not in args  # each algo file sets its gamma
+    for algo in algos:
+        cfg = composed("offline_rl", [a if not a.startswith("algo=") else f"algo={algo}" for a in train])
+        assert cfg.algo.name == algo and cfg.optim.gradient_steps == 3000
+        assert (float(cfg.loss.contraction_coef) > 0) == (algo == "cdp")
     assert table[:3] == ["python", "examples/paper_tables.py", "offline"]
     assert table[3:] == [str(out), "--out", f"{out}/paper_table.md", "--plot", f"{out}/paper_table.png"]
-    proc, commands = dry_run("examples/offline_rl/baselines.sh", out, ALGOS="bc,iql,dql,idql",
-                             EXTRA_DIRS="multirun/results_pointmaze/full")
-    assert [overrides(c)["algo"] for c in commands[:-1]] == ["bc", "iql", "dql", "idql"]
+    proc, commands = dry_run("offline", "baselines", out, "--algos", "bc,iql,dql,idql", "--extra-dirs",
+                             "multirun/results_pointmaze/full")
+    assert overrides(commands[0])["algo"] == "bc,iql,dql,idql"
     assert commands[-1][3:5] == [str(out), "multirun/results_pointmaze/full"]
-    proc, commands = dry_run("examples/offline_rl/baselines.sh", out, ALGOS="bc,td3")
+    proc, commands = dry_run("offline", "baselines", out, "--algos", "bc,td3")
     assert proc.returncode == 2 and commands == [] and "unknown algo 'td3'" in proc.stderr
+    # the results grid: EDP against CDP per data setting, then the mean +- std table
+    proc, commands = dry_run("offline", "results", out, "network.hidden_dim=64")
+    assert proc.returncode == 0, proc.stderr
+    *train, table = commands
+    assert [overrides(c)["hydra.sweep.dir"] for c in train] == [f"{out}/{s}" for s in ("full", "data10", "noisy")]
+    assert [(overrides(c)["replay_buffer.data_fraction"], overrides(c)["replay_buffer.action_noise"]) for c in train] \
+        == [("1.0", "0.0"), ("0.1", "0.0"), ("1.0", "0.1")]
+    assert all(overrides(c)["algo"] == "edp,cdp" and c[-1] == "network.hidden_dim=64" for c in train)
+    assert table == ["python", "examples/offline_rl/aggregate.py", str(out), "--plot", f"{out}/results.png"]
 
 
-def test_imitation_baselines_dry_run(tmp_path):
+def test_imitation_grids_dry_run(tmp_path):
     out = tmp_path / "out"
-    proc, commands = dry_run("examples/imitation/baselines.sh", out)
+    proc, commands = dry_run("imitation", "baselines", out)
     assert proc.returncode == 0, proc.stderr
     *train, table = commands
     plain, contractive = ["bc_gmm", "dp_dit", "dp_unet", "dbc_dit"], ["cdp_dit", "cdp_unet"]
-    gamma = {"lift": "0.01", "can": "0.1"}  # examples/imitation/results.sh's per task
+    gamma = {"lift": "0.01", "can": "0.1"}  # the paper's Table 5, low-dim
     # per task one multirun of the rows without contraction, then one of the cdp rows with the task's gamma
     assert [(overrides(c)["dataset"], overrides(c)["algo"]) for c in train] == [
         (f"scripted/{task}", ",".join(group)) for task in ("lift", "can") for group in (plain, contractive)]
     for command in train:
         args = overrides(command)
         task, members = args["dataset"].split("/")[1], args["algo"].split(",")
-        group = "cdp" if members[0].startswith("cdp") else "baselines"
+        group = "contractive" if members[0].startswith("cdp") else "baselines"
         assert command[:3] == ["python", "examples/imitation/dbc_cdp.py", "-m"]
-        assert args["hydra.sweep.dir"] == f"{out}/{task}/{group}" and args["seed"] == "0,1,2"
+        assert args["hydra.sweep.dir"] == f"{out}/{task}/full/{group}" and args["seed"] == "0,1,2"
         assert (args["logger.eval_iter"], args["logger.eval_episodes"]) == ("2500", "20")
-        assert args.get("loss.contraction_coef") == (gamma[task] if group == "cdp" else None)
+        assert args.get("loss.contraction_coef") == (gamma[task] if group == "contractive" else None)
         for algo in members:
             cfg = composed("imitation", [a if not a.startswith("algo=") else f"algo={algo}" for a in command])
-            if cfg is not None:
-                assert cfg.algo.name == algo
-                assert float(cfg.loss.contraction_coef) == (float(gamma[task]) if group == "cdp" else 0.0)
+            assert cfg.algo.name == algo
+            assert float(cfg.loss.contraction_coef) == (float(gamma[task]) if group == "contractive" else 0.0)
     assert table[:4] == ["python", "examples/paper_tables.py", "imitation", str(out)]
-    proc, commands = dry_run("examples/imitation/baselines.sh", out, ALGOS="cdp,dbc", TASKS="can", GAMMA_CAN="1.0")
+    proc, commands = dry_run("imitation", "baselines", out, "--algos", "cdp,dbc", "--tasks", "can", "--gamma", "1.0")
     assert [(overrides(c)["algo"], overrides(c).get("loss.contraction_coef")) for c in commands[:-1]] == [
-        ("dbc", None), ("cdp", "1.0")]
-    proc, _ = dry_run("examples/imitation/baselines.sh", out, TASKS="square")
-    assert proc.returncode == 2 and "unknown task 'square'" in proc.stderr
+        ("dbc", None), ("cdp", "1")]
+    proc, _ = dry_run("imitation", "baselines", out, "--tasks", "transport")
+    assert proc.returncode == 2 and "unknown task 'transport'" in proc.stderr
+    # the results grid: DBC against CDP per data setting on Lift, then the mean +- std table
+    proc, commands = dry_run("imitation", "results", out)
+    *train, table = commands
+    assert [(overrides(c)["hydra.sweep.dir"], overrides(c)["algo"]) for c in train] == [
+        (f"{out}/lift/{s}/{g}", a) for s in ("full", "data10", "noisy") for g, a in (("baselines", "dbc"),
+                                                                                      ("contractive", "cdp"))]
+    assert table[1] == "examples/offline_rl/aggregate.py"

@@ -43,8 +43,8 @@ from torchrl_cdp.training import CDP_METRICS, config_differences, config_value, 
 
 __all__ = ["ACTOR_KINDS", "CONTRACTION_ONLY", "AlgoSpec", "LogAccumulator", "MetricHistory", "RunFolder",
            "cosine_decay", "due", "load_algo_specs", "make_logger", "matches", "median_sampler_sensitivity",
-           "open_run_folder", "plot_history", "resolve_algo", "run_checkpoint_entries", "seed_everything", "upgrade_saved_config",
-           "write_summary"]
+           "open_run_folder", "plot_history", "resolve_algo", "run_checkpoint_entries", "seed_everything",
+           "upgrade_saved_config", "write_summary"]
 
 #: what ``algo.actor`` may be: a diffusion sampler (which the contraction term can act on), or a policy without one
 ACTOR_KINDS = ("diffusion", "deterministic", "gaussian", "gmm")

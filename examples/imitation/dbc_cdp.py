@@ -68,23 +68,7 @@ from torchrl_cdp.envs.robosuite import (
 )
 from torchrl_cdp.modules.gmm import make_gmm_actor
 from torchrl_cdp.nn import ObservationEncoder
-from torchrl_cdp.runs import (
-    CONTRACTION_ONLY,
-    AlgoSpec,
-    LogAccumulator,
-    MetricHistory,
-    cosine_decay,
-    due,
-    make_logger,
-    median_sampler_sensitivity,
-    open_run_folder,
-    plot_history,
-    resolve_algo,
-    run_checkpoint_entries,
-    seed_everything,
-    upgrade_saved_config,
-    write_summary,
-)
+from torchrl_cdp import runs
 from torchrl_cdp.training import config_value as _get
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
@@ -262,7 +246,7 @@ def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim:
     """
     rb, net = cfg.replay_buffer, cfg.network
     obs_shape = None if observation_encoder is not None else (rb.obs_steps, obs_dim)
-    spec = AlgoSpec.from_config(cfg.algo, family="imitation")
+    spec = runs.AlgoSpec.from_config(cfg.algo, family="imitation")
     if spec.loss == "bc":
         gmm = cfg.gmm
         actor = make_gmm_actor(action_shape, obs_shape, obs_steps=rb.obs_steps, observation_encoder=observation_encoder,
@@ -293,7 +277,7 @@ def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim:
     return actor, loss_module
 
 
-def loss_terms(spec: AlgoSpec) -> tuple[str, ...]:
+def loss_terms(spec: runs.AlgoSpec) -> tuple[str, ...]:
     """The entries of the loss module's output summed into the training loss; the first is the one reported."""
     return ("loss_bc",) if spec.loss == "bc" else ("loss_diffusion", "loss_contraction")
 
@@ -317,7 +301,7 @@ def upgrade_legacy_config(saved: dict, current: dict) -> dict:
         saved["network"].setdefault("time_spacing", "logsnr")
         saved["network"].setdefault("unet", _get(current, "network.unet"))
         saved.setdefault("gmm", current.get("gmm"))
-    return upgrade_saved_config(saved, current)
+    return runs.upgrade_saved_config(saved, current)
 
 
 # --- evaluation -------------------------------------------------------------------------------------------
@@ -365,7 +349,7 @@ def evaluate(policy, env, cfg, step, procs, num_episodes, diagnostic) -> tuple[d
                    "eval/wall_time_s": result["wall_time_s"]}
         if diagnostic is not None and procs.main:
             # over dataset windows; DDPM's per-step draws the same at every call (the map must be deterministic)
-            metrics["eval/sampler_sensitivity"] = median_sampler_sensitivity(
+            metrics["eval/sampler_sensitivity"] = runs.median_sampler_sensitivity(
                 actor, actor.read_observation(diagnostic), diagnostic.batch_size[0], seed=step, step_noise_seed=step)
     finally:
         if diffusion:
@@ -396,14 +380,14 @@ def digest(module: nn.Module) -> str:
     return hasher.hexdigest()
 
 
-def algo_spec(cfg: DictConfig) -> AlgoSpec:
+def algo_spec(cfg: DictConfig) -> runs.AlgoSpec:
     """The row of ``algo/<name>.yaml`` (picked by ``algo=<name>``), checked against gamma."""
-    spec = resolve_algo(cfg.algo, Path(__file__).parent / "algo", "imitation")
+    spec = runs.resolve_algo(cfg.algo, Path(__file__).parent / "algo", "imitation")
     spec.check_coef(float(cfg.loss.contraction_coef), "loss.contraction_coef")
     return spec
 
 
-def check_config(cfg: DictConfig, procs: Processes) -> AlgoSpec:
+def check_config(cfg: DictConfig, procs: Processes) -> runs.AlgoSpec:
     """Settings that cannot work, named before any data is read or network built; the row's spec."""
     spec = algo_spec(cfg)
     rb = cfg.replay_buffer
@@ -455,14 +439,14 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     run_dir = Path(procs.broadcast(str(own_dir)))
     if own_dir != run_dir and set(os.listdir(own_dir)) <= {".hydra", "dbc_cdp.log"}:
         shutil.rmtree(own_dir, ignore_errors=True)  # a rank whose clock gave another time-stamped folder
-    run = open_run_folder(run_dir, cfg.resume, config, resumable_keys=RESUMABLE_KEYS,  # the same on every rank
+    run = runs.open_run_folder(run_dir, cfg.resume, config, resumable_keys=RESUMABLE_KEYS,  # the same on every rank
                           keep_checkpoints=cfg.logger.keep_checkpoints, upgrade_config=upgrade_legacy_config)
     state = run.state
     if state is not None and state["world_size"] != procs.world_size:
         raise ValueError(f"resume={cfg.resume!r}: the checkpoint {run.resume_path} was trained by "
                          f"{state['world_size']} process(es), this job has {procs.world_size}: each process's "
                          "sample stream continues exactly only with the same number of processes")
-    seed_everything(cfg.seed)  # the same seed everywhere first: every process builds the same initial networks
+    runs.seed_everything(cfg.seed)  # the same seed everywhere first: every process builds the same initial networks
 
     # --- data: robomimic demos -> data_fraction, action noise -> windows of normalised observations / actions ---
     path = dataset_file(cfg, procs)
@@ -520,7 +504,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     def lr_factor(step: int) -> float:
         factor = min(1.0, (step + 1) / warmup) if warmup else 1.0
         if cfg.optim.lr_schedule == "cosine":
-            factor *= cosine_decay(step, total_steps)
+            factor *= runs.cosine_decay(step, total_steps)
         return factor
 
     scheduler = LambdaLR(optimizer, lr_factor)
@@ -528,13 +512,13 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     # --- logger, history, log accumulator, restored state ---
     exp_name = state["exp_name"] if state is not None else (
         cfg.logger.exp_name or f"{spec.name}_{_slug(cfg.dataset)}_{cfg.obs}_seed{cfg.seed}")
-    step, accumulator = 0, LogAccumulator()
+    step, accumulator = 0, runs.LogAccumulator()
     if state is not None:
         load_state_into(state, loss=loss_module, ema=ema, optimizer=optimizer, scheduler=scheduler)
         step = state["step"]
         run.resumed(step, main=procs.main)
-    logger = make_logger(cfg.logger, run.path, exp_name, config, state) if procs.main else None
-    history = MetricHistory(logger, state["history"] if state is not None else None)
+    logger = runs.make_logger(cfg.logger, run.path, exp_name, config, state) if procs.main else None
+    history = runs.MetricHistory(logger, state["history"] if state is not None else None)
     # from here on each process draws its own stream (batches, diffusion times and noise, crops)
     if state is not None:
         mine = state["process_states"][procs.rank]
@@ -543,7 +527,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
             accumulator.load_state_dict(mine["log_accumulator"])
         set_rng_state(mine["rng"])  # last, so that nothing above shifts the draws that follow
     else:
-        seed_everything(process_seed(cfg.seed, procs.rank))
+        runs.seed_everything(process_seed(cfg.seed, procs.rank))
     # gradients are averaged over the processes in backward (gloo on CPU, nccl on CUDA)
     train_module = loss_module if procs.world_size == 1 else DistributedDataParallel(
         loss_module, device_ids=[device.index] if device.type == "cuda" else None)
@@ -555,7 +539,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
         if procs.main:
             run.manager.save(step, {
                 **state_of(loss=loss_module, ema=ema, optimizer=optimizer, scheduler=scheduler),
-                **run_checkpoint_entries(step, config, exp_name, history, logger),
+                **runs.run_checkpoint_entries(step, config, exp_name, history, logger),
                 "world_size": procs.world_size, "process_states": streams,
                 "obs_stats": obs_stats.state_dict(), "action_normalizer": action_normalizer.state_dict(),
             })
@@ -579,9 +563,9 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
         accumulator.add(loss_td.detach(), time.perf_counter() - tic)
         progress.update(1)
 
-        if due(step, cfg.logger.log_interval, total_steps):
+        if runs.due(step, cfg.logger.log_interval, total_steps):
             sums, count = accumulator.sums, accumulator.count
-            names = sorted(k for k in sums.keys() if not (coef == 0 and k in CONTRACTION_ONLY))
+            names = sorted(k for k in sums.keys() if not (coef == 0 and k in runs.CONTRACTION_ONLY))
             local_loss = float(sums[terms[0]]) / count
             means = procs.sum(torch.stack([sums[k] for k in names]).double().cpu()) / (count * procs.world_size)
             history.log(step, {**{f"train/{k}": float(v) for k, v in zip(names, means)},
@@ -590,7 +574,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
             progress.set_postfix(postfix)
             session_train_time += accumulator.train_time
             accumulator.reset()
-        if cfg.logger.eval_episodes and due(step, cfg.logger.eval_iter, total_steps):
+        if cfg.logger.eval_episodes and runs.due(step, cfg.logger.eval_iter, total_steps):
             procs.broadcast_module(ema.module)
             metrics, episodes = evaluate(policy, eval_env, cfg, step, procs, shares[procs.rank], diagnostic)
             episodes_run.append(episodes)
@@ -598,8 +582,8 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
             postfix["success"] = f"{metrics['eval/success_rate']:.2f}"
             progress.set_postfix(postfix)
             if procs.main:
-                plot_history(history.rows, curves, title, PANELS)
-        if due(step, cfg.logger.checkpoint_interval, total_steps):
+                runs.plot_history(history.rows, curves, title, PANELS)
+        if runs.due(step, cfg.logger.checkpoint_interval, total_steps):
             save_checkpoint()
     progress.close()
 
@@ -618,8 +602,8 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     final = history.final_eval()
     if procs.main:
         if not curves.exists():  # resumed at the last step, or no evaluation
-            plot_history(history.rows, curves, title, PANELS)
-        write_summary(run.path, exp_name, {
+            runs.plot_history(history.rows, curves, title, PANELS)
+        runs.write_summary(run.path, exp_name, {
             "algo": spec.name, "dataset": str(cfg.dataset), "dataset_file": str(path),
             "env_name": (dataset.env_args or {}).get("env_name"),
             "obs": cfg.obs, "denoiser": cfg.network.denoiser if spec.diffusion else None, "contraction_coef": coef,

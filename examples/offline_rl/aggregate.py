@@ -18,11 +18,13 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 from omegaconf import OmegaConf
 
+from torchrl_cdp.runs import AlgoSpec
 from torchrl_cdp.training import read_scalars
 
 METRICS = {  # column title: logged metric
@@ -34,9 +36,9 @@ METRICS = {  # column title: logged metric
     "loss_contraction": "train/loss_contraction",
     "loss_qvalue": "train/loss_qvalue",
 }
-# settings that never split groups
+# settings that never split groups (the algorithm splits them by its name; the rest of its algo node follows it)
 IGNORED = ("seed", "resume", "logger.", "compile.", "network.device", "network.num_threads", "env.serial",
-           "replay_buffer.root")
+           "replay_buffer.root", *(f"algo.{f.name}" for f in fields(AlgoSpec) if f.name != "name"))
 
 
 def flatten(config: dict, prefix: str = "") -> dict:

@@ -58,23 +58,7 @@ from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores
 from torchrl_cdp.modules.idql import IDQLSelectionActor, make_value_network
 from torchrl_cdp.modules.offline_baselines import make_bc_actor, make_iql_actor
 from torchrl_cdp.objectives.idql import IDQLLoss
-from torchrl_cdp.runs import (
-    CONTRACTION_ONLY,
-    AlgoSpec,
-    LogAccumulator,
-    MetricHistory,
-    cosine_decay,
-    due,
-    make_logger,
-    median_sampler_sensitivity,
-    open_run_folder,
-    plot_history,
-    resolve_algo,
-    run_checkpoint_entries,
-    seed_everything,
-    upgrade_saved_config,
-    write_summary,
-)
+from torchrl_cdp import runs
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
 RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "compile.", "network.device", "network.num_threads",
@@ -144,15 +128,15 @@ def evaluate(agent: "Agent", env, cfg, step, ref, diagnostic_obs) -> dict[str, f
     if diagnostic_obs is not None and actor is not None:
         # DDPM (dql, idql) along one draw of its step noises, the same in every call
         with agent.loss.target_actor_network_params.to_module(actor):
-            metrics["eval/sampler_sensitivity"] = median_sampler_sensitivity(
+            metrics["eval/sampler_sensitivity"] = runs.median_sampler_sensitivity(
                 actor, diagnostic_obs, len(diagnostic_obs), seed=step, step_noise_seed=step + 1)
     return metrics
 
 
-def plot_curves(history: MetricHistory, path: Path, title: str) -> None:
+def plot_curves(history: runs.MetricHistory, path: Path, title: str) -> None:
     """The score (normalized score, else return) and :data:`PANELS` over training."""
     score = "eval/normalized_score" if "eval/normalized_score" in history.rows else "eval/return"
-    plot_history(history.rows, path, title, [(score.split("/")[1].replace("_", " "), [score]), *PANELS])
+    runs.plot_history(history.rows, path, title, [(score.split("/")[1].replace("_", " "), [score]), *PANELS])
 
 
 class Agent(NamedTuple):
@@ -258,9 +242,9 @@ def build_bc(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
 BUILDERS = {"bc": build_bc, "iql": build_iql, "edp": build_edp, "idql": build_idql}
 
 
-def algo_spec(cfg: DictConfig) -> AlgoSpec:
+def algo_spec(cfg: DictConfig) -> runs.AlgoSpec:
     """The algorithm of ``algo/<name>.yaml`` (picked by ``algo=<name>``), checked against gamma before any work."""
-    spec = resolve_algo(cfg.algo, Path(__file__).parent / "algo", "offline")
+    spec = runs.resolve_algo(cfg.algo, Path(__file__).parent / "algo", "offline")
     if spec.loss not in BUILDERS:
         raise ValueError(f"algo={spec.name}: algo.loss={spec.loss!r} has no builder in this script; expected one "
                          f"of {sorted(BUILDERS)}")
@@ -278,10 +262,10 @@ def main(cfg: DictConfig) -> float | None:
     spec = algo_spec(cfg)
 
     # --- run folder: a resumed checkpoint brings its folder, observation statistics and history ---
-    run = open_run_folder(HydraConfig.get().runtime.output_dir, cfg.resume, config, resumable_keys=RESUMABLE_KEYS,
-                          keep_checkpoints=cfg.logger.keep_checkpoints, upgrade_config=upgrade_saved_config)
+    run = runs.open_run_folder(HydraConfig.get().runtime.output_dir, cfg.resume, config, resumable_keys=RESUMABLE_KEYS,
+                          keep_checkpoints=cfg.logger.keep_checkpoints, upgrade_config=runs.upgrade_saved_config)
     state = run.state
-    seed_everything(cfg.seed)
+    runs.seed_everything(cfg.seed)
 
     # --- data: transitions -> data_fraction, reward scaling -> action noise -> normalised observations ---
     transitions, dataset_name, eval_source = load_transitions(cfg)
@@ -325,13 +309,15 @@ def main(cfg: DictConfig) -> float | None:
     optimizer = group_optimizers(*[torch.optim.Adam(params.parameters(), lr=lr, fused=True)
                                    for params, lr, _ in agent.optim_groups])
     total_steps = cfg.optim.gradient_steps
-    scheduler = LambdaLR(optimizer, [(lambda step: cosine_decay(step, total_steps)) if decays else (lambda step: 1.0)
-                                     for _, _, decays in agent.optim_groups])
+    def cosine(step):
+        return runs.cosine_decay(step, total_steps)
+
+    scheduler = LambdaLR(optimizer, [cosine if decays else (lambda step: 1.0) for _, _, decays in agent.optim_groups])
 
     # --- logger, history, log accumulator, restored state ---
     exp_name = state["exp_name"] if state is not None else (
         cfg.logger.exp_name or f"{spec.name}_{_slug(cfg.dataset)}_seed{cfg.seed}")
-    step, accumulator = 0, LogAccumulator()
+    step, accumulator = 0, runs.LogAccumulator()
     if state is not None:
         load_state_into(state, loss=loss_module, optimizer=optimizer, scheduler=scheduler,
                         sample_generator=sample_generator)
@@ -339,15 +325,15 @@ def main(cfg: DictConfig) -> float | None:
         if "log_accumulator" in state:  # checkpoints made before it was saved restart the sums
             accumulator.load_state_dict(state["log_accumulator"])
         run.resumed(step)
-    logger = make_logger(cfg.logger, run.path, exp_name, config, state)
-    history = MetricHistory(logger, state["history"] if state is not None else None)
+    logger = runs.make_logger(cfg.logger, run.path, exp_name, config, state)
+    history = runs.MetricHistory(logger, state["history"] if state is not None else None)
     if state is not None:
         set_rng_state(state["rng"])  # last, so that nothing above shifts the draws that follow
 
     def save_checkpoint() -> None:
         run.manager.save(step, {
             **state_of(loss=loss_module, optimizer=optimizer, scheduler=scheduler, sample_generator=sample_generator),
-            **run_checkpoint_entries(step, config, exp_name, history, logger),
+            **runs.run_checkpoint_entries(step, config, exp_name, history, logger),
             "rng": get_rng_state(), "obs_stats": obs_stats.state_dict(), "log_accumulator": accumulator.state_dict(),
         })
 
@@ -396,20 +382,20 @@ def main(cfg: DictConfig) -> float | None:
         accumulator.add(loss_td, time.perf_counter() - tic)
         progress.update(1)
 
-        if due(step, cfg.logger.log_interval, total_steps):
-            means = accumulator.means(skip=CONTRACTION_ONLY if coef == 0 else ())
+        if runs.due(step, cfg.logger.log_interval, total_steps):
+            means = accumulator.means(skip=runs.CONTRACTION_ONLY if coef == 0 else ())
             history.log(step, {**{f"train/{k}": v for k, v in means.items()}, "train/lr": scheduler.get_last_lr()[0],
                                "train/steps_per_s": accumulator.steps_per_s()})
             postfix["loss"] = f"{sum(means[key] for key in agent.loss_keys):.3g}"
             progress.set_postfix(postfix)
             accumulator.reset()
-        if due(step, cfg.logger.eval_iter, total_steps):
+        if runs.due(step, cfg.logger.eval_iter, total_steps):
             metrics = evaluate(agent, eval_env, cfg, step, ref, diagnostic_obs)
             history.log(step, metrics)
             postfix["score"] = f"{metrics.get('eval/normalized_score', metrics['eval/return']):.1f}"
             progress.set_postfix(postfix)
             plot_curves(history, curves, title)
-        if due(step, cfg.logger.checkpoint_interval, total_steps):
+        if runs.due(step, cfg.logger.checkpoint_interval, total_steps):
             save_checkpoint()
     progress.close()
 
@@ -418,7 +404,7 @@ def main(cfg: DictConfig) -> float | None:
     if not curves.exists():  # resumed at the last step: nothing was plotted
         plot_curves(history, curves, title)
     final = history.final_eval()
-    write_summary(run.path, exp_name, {
+    runs.write_summary(run.path, exp_name, {
         "algo": spec.name, "dataset": str(cfg.dataset), "dataset_id": dataset_name, "contraction_coef": coef,
         "seed": cfg.seed, "gradient_steps": step, "steps_this_session": step - start_step, "wall_time_s": wall_time,
         "final": final})
