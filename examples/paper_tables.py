@@ -11,12 +11,14 @@ config flattening are those of ``examples/offline_rl/aggregate.py``. Layout, as 
 - one row per benchmark setting: the dataset, plus ``obs`` / ``env.name`` when they vary and a ``data``
   column (``full``, ``10%``, ``noise 0.1``) when ``replay_buffer.data_fraction`` / ``action_noise`` vary or
   are not the defaults; sorted by dataset, then full data, a fraction of it, noisy actions;
-- one column per algorithm (the Hydra ``algo`` group's ``algo.name``) in the paper's order: offline BC, IQL,
-  DQL, EDP, IDQL, CDP; imitation BC-GMM, DP-DiT, DP-Unet, DBC-DiT, CDP-DiT, CDP-Unet, then the MLP pair DBC,
-  CDP (the CPU default); other names after them; columns without runs are left out. Runs made before the
-  ``algo`` switch existed are labelled by their contraction coefficient: offline ``cdp`` if
-  ``loss.contraction_coef > 0`` else ``edp``; imitation ``cdp`` / ``dbc``, with ``_dit`` when
-  ``network.denoiser`` is ``dit``;
+- one column per algorithm (the Hydra ``algo`` group's ``algo.name``), titled and ordered as each
+  ``algo/<name>.yaml`` declares (``algo.title``, ``algo.order``: the paper's order, offline BC, IQL, DQL, EDP,
+  IDQL, CDP; imitation BC-GMM, DP-DiT, DP-Unet, DBC-DiT, CDP-DiT, CDP-Unet, then the MLP pair DBC, CDP, the CPU
+  default); other names after them; columns without runs are left out. Older runs: those whose ``algo`` node
+  has only a name were offline ``edp`` when gamma was 0 (``cdp`` otherwise); runs made before the ``algo``
+  switch existed are labelled by their contraction coefficient (``contraction.coef``, in old configs
+  ``loss.contraction_coef``): offline ``cdp`` if > 0 else ``edp``; imitation ``cdp`` / ``dbc``, with ``_dit``
+  when ``network.denoiser`` is ``dit``;
 - cells ``mean ± std (n)`` over the n seeds (population std) of each run's last evaluation (``--last K``:
   the mean of its last K evaluations) of the score: the normalized score (offline), the success rate
   (imitation); the best mean of each row in bold (ties as displayed all bold); an ``average`` row (mean of
@@ -27,14 +29,14 @@ config flattening are those of ``examples/offline_rl/aggregate.py``. Layout, as 
 
 Runs of one (row, algorithm) are averaged only when every other setting agrees (settings a run's config
 lacks, e.g. keys added after an old run was made, are not compared; seeds, logging, device and compile
-settings never count). Choice made here: a different ``loss.contraction_coef`` splits the column, labelled
+settings never count). Choice made here: a different ``contraction.coef`` splits the column, labelled
 with gamma (``CDP (γ=0.01)``, ``CDP (γ=0.1)``), so a gamma sweep reads as adjacent columns; a gamma that
 differs only between rows (the paper's per-task gamma) keeps one column and the caption lists it per row.
 Any other difference (gradient steps, network width, ...) is an error that names the keys and their values;
 ``--split KEY`` (repeatable) splits columns on that key too, instead. Two runs of one cell with the same seed
 are an error too (the same folder given twice, or a sweep repeated).
 
-Example (the PointMaze EDP / CDP runs of ``examples/offline_rl/results.sh``, full data)::
+Example (the PointMaze EDP / CDP runs of ``examples/run_grid.py offline results``, full data)::
 
     python examples/paper_tables.py offline multirun/results_pointmaze/full --out table1.md --plot table1.png
 """
@@ -70,10 +72,10 @@ SENSITIVITY = ("sampler sensitivity", 3)
 #: the settings that make a row (benchmark setting); the data keys are shown in one "data" column
 ROW_KEYS = ("dataset", "obs", "env.name", "replay_buffer.data_fraction", "replay_buffer.action_noise")
 DATA_KEYS = ("replay_buffer.data_fraction", "replay_buffer.action_noise")
-DEFAULT_SPLIT = ("loss.contraction_coef",)
+DEFAULT_SPLIT = ("contraction.coef",)
 #: besides aggregate.IGNORED: settings that never make two runs different experiments
 IGNORED = tuple(aggregate.IGNORED) + ("replay_buffer.scratch_dir", "algo.")
-_GAMMA = "loss.contraction_coef"
+_GAMMA = "contraction.coef"
 
 
 def algo_name(config: dict, mode: str) -> str:
@@ -84,17 +86,17 @@ def algo_name(config: dict, mode: str) -> str:
 
     Examples
     --------
-    >>> algo_name({"algo.name": "iql", "loss.contraction_coef": 0.0}, "offline")
+    >>> algo_name({"algo.name": "iql", "contraction.coef": 0.0}, "offline")
     'iql'
-    >>> algo_name({"algo.name": "cdp", "algo.loss": "edp", "loss.contraction_coef": 0.0}, "offline")
+    >>> algo_name({"algo.name": "cdp", "algo.loss": "edp", "contraction.coef": 0.0}, "offline")
     'cdp'
-    >>> algo_name({"loss.contraction_coef": 0.1}, "offline"), algo_name({"loss.contraction_coef": 0}, "offline")
+    >>> algo_name({"contraction.coef": 0.1}, "offline"), algo_name({"contraction.coef": 0}, "offline")
     ('cdp', 'edp')
-    >>> algo_name({"algo.name": "cdp", "loss.contraction_coef": 0.0}, "offline")  # before identity was declared
+    >>> algo_name({"algo.name": "cdp", "contraction.coef": 0.0}, "offline")  # before identity was declared
     'edp'
-    >>> algo_name({"loss.contraction_coef": 0.0, "network.denoiser": "dit"}, "imitation")
+    >>> algo_name({"contraction.coef": 0.0, "network.denoiser": "dit"}, "imitation")
     'dbc_dit'
-    >>> algo_name({"loss.contraction_coef": 0.01, "network.denoiser": "residual_mlp"}, "imitation")
+    >>> algo_name({"contraction.coef": 0.01, "network.denoiser": "residual_mlp"}, "imitation")
     'cdp'
     """
     if mode not in ALGOS:
@@ -213,7 +215,7 @@ def arrange(records: list[dict], mode: str, split: tuple[str, ...] = DEFAULT_SPL
     --------
     >>> from pathlib import Path
     >>> def run(seed, algo=None, coef=0.0, score=1.0):
-    ...     config = {"dataset": "pointmaze/umaze", "seed": seed, "loss.contraction_coef": coef}
+    ...     config = {"dataset": "pointmaze/umaze", "seed": seed, "contraction.coef": coef}
     ...     config.update({"algo.name": algo} if algo else {})
     ...     return {"dir": Path(f"run{seed}{algo}{coef}"), "config": config, "steps": 10,
     ...             "values": {"normalized score": score}}
@@ -498,7 +500,7 @@ def main(argv=None) -> int:
     parser.add_argument("--plot", type=Path, default=None, help="also draw grouped bars into this PNG")
     parser.add_argument("--split", action="append", default=[], metavar="KEY",
                         help="a config key (e.g. optim.gradient_steps) whose values get their own columns "
-                             "(loss.contraction_coef always does)")
+                             "(contraction.coef always does)")
     args = parser.parse_args(argv)
     if args.last < 1:
         parser.error(f"--last must be >= 1, got {args.last}")

@@ -61,10 +61,10 @@ TASK_EDP=() TASK_DQL=() TASK_IDQL=() TASK_IQL=()
 
 # algo_overrides ALGO GAMMA: ALGO_ARGS, the overrides of one row's multirun (besides the task's and the shared ones)
 algo_overrides() {
-  local edp=(loss.contraction_type=frobenius_x0 loss.contraction_time_fraction=0.1 network.hidden_dim=256
+  local edp=(contraction=frobenius_x0 contraction.time_fraction=0.1 network.hidden_dim=256
              network.critic_hidden_dim=256 loss.ema_every=5 "${TASK_EDP[@]}")
   case "$1" in
-    cdp) ALGO_ARGS=(algo=cdp "loss.contraction_coef=$2" "${edp[@]}") ;;
+    cdp) ALGO_ARGS=(algo=cdp "contraction.coef=$2" "${edp[@]}") ;;
     edp) ALGO_ARGS=(algo=edp "${edp[@]}") ;;
     dql) ALGO_ARGS=(algo=dql network.hidden_dim=256 network.critic_hidden_dim=256 loss.ema_every=5 "${TASK_DQL[@]}") ;;
     idql) ALGO_ARGS=(algo=idql network.hidden_dim=256 network.critic_hidden_dim=256 idql.value_hidden_dim=256

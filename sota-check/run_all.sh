@@ -78,8 +78,8 @@ TABLE2_ALGOS=bc_gmm,dp_dit,dp_unet,dbc_dit,cdp_dit,cdp_unet
 # observation and one action per call. The CDP rows add the contraction term with gamma GAMMA.
 _dbc_algo_args() {
   local algo=$1 gamma=$2 obs=$3
-  local cdp=("loss.contraction_coef=$gamma" loss.contraction_type=frobenius_x0 loss.contraction_time_fraction=1.0
-             loss.contraction_batch_size=null)
+  local cdp=("contraction.coef=$gamma" contraction=frobenius_x0 contraction.time_fraction=1.0
+             contraction.batch_size=null)
   local dbc=(replay_buffer.batch_size=512 loss.ema_decay=0.995 network.solver=dpmsolver++_2m network.num_steps=15
              network.num_extra_steps=8)
   local mlp=(network.denoiser=residual_mlp network.hidden_dim=512 network.num_layers=3 replay_buffer.obs_steps=2

@@ -55,7 +55,7 @@ IMITATION_SMOKE_OVERRIDES = [
     "algo=dbc,cdp", "seed=0", "replay_buffer.scripted_demos=4", "replay_buffer.batch_size=32",
     f"optim.gradient_steps={SMOKE_STEPS}", "logger.log_interval=10", "logger.eval_iter=10",
     "logger.checkpoint_interval=10", "logger.eval_episodes=2", "logger.eval_envs=2", "env.max_episode_steps=20",
-    "logger.diagnostic_states=4", "logger.progress_bar=false", "loss.contraction_batch_size=16", "loss.ema_start=5",
+    "logger.diagnostic_states=4", "logger.progress_bar=false", "contraction.batch_size=16", "loss.ema_start=5",
     "network.hidden_dim=32", "network.num_steps=4", "network.num_extra_steps=2",
 ]
 
@@ -96,7 +96,7 @@ def offline_required_metrics(config: dict) -> list[str]:
     """The metrics a run of ``examples/offline_rl/edp_cdp.py`` with this (Hydra) config must have logged.
 
     Examples:
-        >>> offline_required_metrics({"algo": {"name": "bc"}, "loss": {"contraction_coef": 0.0},
+        >>> offline_required_metrics({"algo": {"name": "bc"}, "contraction": {"coef": 0.0},
         ...                           "logger": {"diagnostic_states": 16}})
         ['train/loss_bc', 'train/lr', 'train/steps_per_s', 'eval/return']
     """
@@ -116,10 +116,10 @@ def run_required_metrics(config: dict) -> list[str]:
     """The metrics a run with this (Hydra) config must have logged, for either example.
 
     Examples:
-        >>> run_required_metrics({"obs": "lowdim", "loss": {"contraction_coef": 0.0},
+        >>> run_required_metrics({"obs": "lowdim", "contraction": {"coef": 0.0},
         ...                       "logger": {"eval_episodes": 0, "diagnostic_states": 16}})
         ['train/loss_diffusion', 'train/loss_contraction', 'train/lr', 'train/steps_per_s']
-        >>> run_required_metrics({"obs": "lowdim", "algo": {"name": "bc_gmm"}, "loss": {"contraction_coef": 0.0},
+        >>> run_required_metrics({"obs": "lowdim", "algo": {"name": "bc_gmm"}, "contraction": {"coef": 0.0},
         ...                       "logger": {"eval_episodes": 2, "diagnostic_states": 16}})[-1]
         'eval/num_episodes'
     """

@@ -41,7 +41,7 @@ from tensordict import TensorDict
 from torchrl_cdp.checkpoint import CheckpointManager, load_checkpoint
 from torchrl_cdp.training import CDP_METRICS, config_differences, config_value, truncate_scalars
 
-__all__ = ["ACTOR_KINDS", "CONTRACTION_ONLY", "AlgoSpec", "LogAccumulator", "MetricHistory", "RunFolder",
+__all__ = ["ACTOR_KINDS", "CONTRACTION_ONLY", "LEGACY_CONTRACTION_KEYS", "AlgoSpec", "LogAccumulator", "MetricHistory", "RunFolder",
            "cosine_decay", "due", "load_algo_specs", "make_logger", "matches", "median_sampler_sensitivity",
            "open_run_folder", "plot_history", "resolve_algo", "run_checkpoint_entries", "seed_everything",
            "upgrade_saved_config", "write_summary"]
@@ -203,16 +203,38 @@ def open_run_folder(run_dir: str | Path, resume, config: dict, *, resumable_keys
     return RunFolder(run_dir, manager, state, resume_path)
 
 
+#: the contraction keys of the examples' configs before the ``contraction`` group: loss.<old> -> contraction.<new>
+LEGACY_CONTRACTION_KEYS = {"contraction_coef": "coef", "contraction_type": "type", "contraction_threshold": "threshold",
+                           "num_power_iterations": "num_power_iterations", "contraction_time_fraction": "time_fraction",
+                           "contraction_batch_size": "batch_size", "contraction_estimator": "estimator",
+                           "num_probes": "num_probes"}
+
+
 def upgrade_saved_config(saved: dict, current: dict) -> dict:
-    """A checkpoint's config from an earlier version of the examples, with the keys added since at the values
-    that describe what it ran, so that a resume compares the settings it had: the algorithm's identity
-    (``algo.family``, ``algo.loss``, ...: a checkpoint whose ``algo`` node has its name only gets the current
-    node when the names agree).
+    """A checkpoint's config from an earlier version of the examples, with the keys moved or added since at the
+    values that describe what it ran, so that a resume compares the settings it had:
+
+    - the contraction settings, ``loss.contraction_coef`` ... before the ``contraction`` group, move to
+      ``contraction.coef`` ...; the fields they lacked take :class:`~torchrl_cdp.contraction.ContractionConfig`'s
+      defaults (what the losses ran with);
+    - the algorithm's identity (``algo.family``, ``algo.loss``, ...): a checkpoint whose ``algo`` node has its name
+      only gets the current node when the names agree.
+
+    The checkpoint's own dict is left as it was.
 
     Example:
         >>> upgrade_saved_config({"algo": {"name": "iql"}}, {"algo": {"name": "iql", "loss": "iql"}})
         {'algo': {'name': 'iql', 'loss': 'iql'}}
+        >>> upgrade_saved_config({"loss": {"contraction_coef": 0.1, "eta": 1.0}}, {})["contraction"]["coef"]
+        0.1
     """
+    loss = saved.get("loss")
+    if "contraction" not in saved and isinstance(loss, Mapping) and "contraction_coef" in loss:
+        from torchrl_cdp.contraction import ContractionConfig
+
+        moved = {new: loss[old] for old, new in LEGACY_CONTRACTION_KEYS.items() if old in loss}
+        saved = {**saved, "loss": {k: v for k, v in loss.items() if k not in LEGACY_CONTRACTION_KEYS},
+                 "contraction": {**ContractionConfig().to_dict(), **moved}}
     algo, now = saved.get("algo"), current.get("algo")
     if isinstance(algo, Mapping) and isinstance(now, Mapping) and set(algo) == {"name"} \
             and algo["name"] == now.get("name"):

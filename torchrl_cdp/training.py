@@ -40,17 +40,20 @@ RUN_METRICS = (
     "train/loss_actor", "train/loss_qvalue", "train/loss_diffusion", "train/loss_contraction", "train/q_mean",
     "train/state_action_value", "train/target_value", "eval/return",
 )
-#: what a CDP run (``loss.contraction_coef > 0``) logs besides; EDP has no contraction term to measure
+#: what a CDP run (``contraction.coef > 0``) logs besides; EDP has no contraction term to measure
 CDP_METRICS = ("train/lambda_max", "train/contraction_violation")
 
 
 def contraction_coef(config: Mapping) -> float:
-    """The contraction coefficient gamma of a run's (nested) config.
+    """The contraction coefficient gamma of a run's (nested) config: ``contraction.coef``, or
+    ``loss.contraction_coef`` in the configs made before the examples' ``contraction`` group.
 
     Example:
-        >>> contraction_coef({"loss": {"contraction_coef": 0.1}})
-        0.1
+        >>> contraction_coef({"contraction": {"coef": 0.1}}), contraction_coef({"loss": {"contraction_coef": 0}})
+        (0.1, 0.0)
     """
+    if isinstance(config.get("contraction"), Mapping):
+        return float(config["contraction"]["coef"])
     return float(config["loss"]["contraction_coef"])
 
 
@@ -58,7 +61,7 @@ def required_metrics(config: Mapping) -> list[str]:
     """The metrics a run of ``examples/offline_rl/edp_cdp.py`` with this (Hydra) config must have logged.
 
     Examples:
-        >>> required_metrics({"loss": {"contraction_coef": 0.1}, "logger": {"diagnostic_states": 16}})[-3:]
+        >>> required_metrics({"contraction": {"coef": 0.1}, "logger": {"diagnostic_states": 16}})[-3:]
         ['train/lambda_max', 'train/contraction_violation', 'eval/sampler_sensitivity']
     """
     names = list(RUN_METRICS)

@@ -15,7 +15,9 @@
 # (dp_unet + contraction), bc_gmm (robomimic's BC with a 5-mode Gaussian-mixture head); table: README.md.
 defaults:
   - _self_
-  - algo: cdp
+  - algo: cdp             # the row: algo/<name>.yaml, which declares what it is (algo.*) and sets its gamma
+  - contraction: default  # the term's form: contraction/<preset>.yaml (default, none, frobenius, eigen,
+                          # frobenius_x0, rayleigh_x0), each key a torchrl_cdp.ContractionConfig field
 
 dataset: scripted/lift    # scripted/{lift,can,square}: scripted demos generated on first use (replay_buffer.scripted_*);
                           # or the path of a robomimic HDF5 file, e.g. $ROBOMIMIC_DIR/lift/ph/low_dim_v15.hdf5
@@ -90,15 +92,6 @@ gmm:                      # algo=bc_gmm: robomimic's BC-GMM head (torchrl_cdp.mo
   low_noise_eval: true    # acting: each mode's std shrunk to a tiny value, so a mode's mean is played (robomimic)
 
 loss:
-  contraction_coef: 0.01  # gamma; 0 gives plain DBC (algo=dbc). The paper's Table 5: low-dim lift/can/square/transport
-                          # 0.01/0.1/1.0/0.1, image lift/can 0.01/0.001
-  contraction_type: step_map  # one of torchrl_cdp.contraction.CONTRACTION_TYPES; step_map is a hinge, 0 while every
-                              # solver step contracts by more than beta; the authors' code: frobenius_x0
-  contraction_threshold: 0.1  # beta
-  contraction_time_fraction: 1.0  # imitation penalises every diffusion time (the authors' imitation setting)
-  num_power_iterations: 3
-  contraction_estimator: auto # auto, exact or matrix_free (auto: matrix-free above a few action dims)
-  contraction_batch_size: 64  # penalise this many samples per batch (cost control on CPU); null: all (the paper)
   ema_decay: 0.995        # the evaluated policy is an EMA of the actor (DBC: 0.995)
   ema_every: 1            # update the EMA every this many steps ...
   ema_start: 500          # ... and before this step it follows the actor

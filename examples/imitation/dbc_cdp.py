@@ -49,6 +49,7 @@ from torchrl.objectives import BCLoss
 from tqdm.auto import tqdm
 
 from torchrl_cdp import EMA, ContractiveDiffusionActor, DBCLoss
+from torchrl_cdp.contraction import ContractionConfig
 from torchrl_cdp.checkpoint import get_rng_state, load_state_into, set_rng_state, state_of
 from torchrl_cdp.data import (
     ActionNormalizer,
@@ -230,14 +231,14 @@ def load_dataset(cfg: DictConfig, path: Path, action_normalizer: ActionNormalize
 
 # --- the rows: actor and loss per algo --------------------------------------------------------------------
 
-def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim: int,
-                        observation_encoder: nn.Module | None = None,
+def make_actor_and_loss(cfg: DictConfig, contraction: ContractionConfig, action_shape: tuple[int, ...],
+                        obs_dim: int, observation_encoder: nn.Module | None = None,
                         device: torch.device | str = "cpu") -> tuple[nn.Module, nn.Module]:
     """``(actor, loss_module)`` of the row ``cfg.algo``, on ``device``.
 
     Every ``algo.loss: dbc`` row is a :class:`ContractiveDiffusionActor` with the ``network.denoiser``
-    backbone (``residual_mlp``, ``dit`` or ``unet``, sized by ``network.*``) trained by ``DBCLoss`` (gamma =
-    ``loss.contraction_coef``); the rows differ in the settings their ``algo/NAME.yaml`` sets. An
+    backbone (``residual_mlp``, ``dit`` or ``unet``, sized by ``network.*``) trained by ``DBCLoss`` with
+    the run's ``contraction`` term; the rows differ in the settings their ``algo/NAME.yaml`` sets. An
     ``algo.loss: bc`` row (``bc_gmm``) is robomimic's Gaussian-mixture policy (``gmm.*``) trained by
     TorchRL's ``BCLoss`` (negative log-likelihood). Both read ``"observation"`` ``[B, obs_steps,
     obs_dim]`` (or ``observation_encoder``'s keys) and write ``"action"`` ``[B, *action_shape]``, with
@@ -268,13 +269,7 @@ def make_actor_and_loss(cfg: DictConfig, action_shape: tuple[int, ...], obs_dim:
         schedule=net.schedule, prediction=net.prediction, solver=net.solver, num_steps=net.num_steps,
         time_spacing=net.time_spacing, num_extra_steps=net.num_extra_steps, denoiser_type=net.denoiser,
         denoiser_kwargs=denoiser_kwargs).to(device)
-    loss_module = DBCLoss(
-        actor, contraction_coef=cfg.loss.contraction_coef, contraction_type=cfg.loss.contraction_type,
-        contraction_threshold=cfg.loss.contraction_threshold,
-        contraction_time_fraction=cfg.loss.contraction_time_fraction,
-        num_power_iterations=cfg.loss.num_power_iterations, contraction_estimator=cfg.loss.contraction_estimator,
-        contraction_batch_size=cfg.loss.contraction_batch_size)
-    return actor, loss_module
+    return actor, DBCLoss(actor, contraction=contraction)
 
 
 def loss_terms(spec: runs.AlgoSpec) -> tuple[str, ...]:
@@ -380,16 +375,18 @@ def digest(module: nn.Module) -> str:
     return hasher.hexdigest()
 
 
-def algo_spec(cfg: DictConfig) -> runs.AlgoSpec:
+def algo_spec(cfg: DictConfig, contraction: ContractionConfig) -> runs.AlgoSpec:
     """The row of ``algo/<name>.yaml`` (picked by ``algo=<name>``), checked against gamma."""
     spec = runs.resolve_algo(cfg.algo, Path(__file__).parent / "algo", "imitation")
-    spec.check_coef(float(cfg.loss.contraction_coef), "loss.contraction_coef")
+    spec.check_coef(contraction.coef)
     return spec
 
 
-def check_config(cfg: DictConfig, procs: Processes) -> runs.AlgoSpec:
-    """Settings that cannot work, named before any data is read or network built; the row's spec."""
-    spec = algo_spec(cfg)
+def check_config(cfg: DictConfig, procs: Processes) -> tuple[runs.AlgoSpec, ContractionConfig]:
+    """Settings that cannot work, named before any data is read or network built; the row's spec and the
+    contraction term's settings (built here, once)."""
+    contraction = ContractionConfig.from_dict(cfg.contraction)
+    spec = algo_spec(cfg, contraction)
     rb = cfg.replay_buffer
     if cfg.obs not in ("lowdim", "image"):
         raise ValueError(f"obs must be 'lowdim' or 'image', got {cfg.obs!r}")
@@ -412,7 +409,7 @@ def check_config(cfg: DictConfig, procs: Processes) -> runs.AlgoSpec:
         raise ValueError(f"env.name must be one of {sorted(ROBOMIMIC_TASKS)} or null, got {cfg.env.name!r}")
     if cfg.obs == "image" and episodes:
         require_rendering("evaluating camera-image policies in robosuite")
-    return spec
+    return spec, contraction
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
@@ -429,8 +426,7 @@ def main(cfg: DictConfig) -> float | None:
 def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device) -> float | None:
     if cfg.network.num_threads:
         torch.set_num_threads(cfg.network.num_threads)
-    spec = check_config(cfg, procs)
-    coef = float(cfg.loss.contraction_coef)
+    spec, contraction = check_config(cfg, procs)
     terms = loss_terms(spec)
     rb_cfg = cfg.replay_buffer
 
@@ -491,8 +487,8 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
         encoder = ObservationEncoder(dataset.obs_dim, dataset.image_keys, obs_steps=rb_cfg.obs_steps,
                                      image_size=dataset.image_shape[:2], crop_size=cfg.network.crop_size,
                                      width=cfg.network.image_width, image_features=cfg.network.image_features)
-    actor, loss_module = make_actor_and_loss(cfg, (rb_cfg.horizon, dataset.action_dim), dataset.obs_dim, encoder,
-                                             device)
+    actor, loss_module = make_actor_and_loss(cfg, contraction, (rb_cfg.horizon, dataset.action_dim),
+                                             dataset.obs_dim, encoder, device)
     ema = EMA(actor, decay=cfg.loss.ema_decay, update_after_step=cfg.loss.ema_start, update_every=cfg.loss.ema_every)
     ema.module.eval()  # no random crops when acting
     policy = EnvUnitsPolicy(ema.module, obs_stats, action_normalizer)
@@ -565,7 +561,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
 
         if runs.due(step, cfg.logger.log_interval, total_steps):
             sums, count = accumulator.sums, accumulator.count
-            names = sorted(k for k in sums.keys() if not (coef == 0 and k in runs.CONTRACTION_ONLY))
+            names = sorted(k for k in sums.keys() if contraction.enabled or k not in runs.CONTRACTION_ONLY)
             local_loss = float(sums[terms[0]]) / count
             means = procs.sum(torch.stack([sums[k] for k in names]).double().cpu()) / (count * procs.world_size)
             history.log(step, {**{f"train/{k}": float(v) for k, v in zip(names, means)},
@@ -606,7 +602,8 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
         runs.write_summary(run.path, exp_name, {
             "algo": spec.name, "dataset": str(cfg.dataset), "dataset_file": str(path),
             "env_name": (dataset.env_args or {}).get("env_name"),
-            "obs": cfg.obs, "denoiser": cfg.network.denoiser if spec.diffusion else None, "contraction_coef": coef,
+            "obs": cfg.obs, "denoiser": cfg.network.denoiser if spec.diffusion else None,
+            "contraction_coef": contraction.coef, "contraction": contraction.to_dict(),
             "seed": cfg.seed,
             "world_size": procs.world_size, "num_demos": len(dataset.demos), "num_samples": len(dataset),
             "gradient_steps": step, "steps_this_session": steps_this_session, "wall_time_s": wall_time,

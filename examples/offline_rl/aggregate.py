@@ -5,12 +5,13 @@
 Every folder below the given one that holds ``.hydra/config.yaml`` is a run. A run contributes the
 last logged value of each metric (``--last K``: the mean of its last K values; for the evaluation
 metrics these are evaluations), read from its CSV logs. Runs are grouped by dataset,
-``contraction_coef`` and any other setting that differs between runs (except the seed and logging
+``contraction.coef`` (gamma; ``loss.contraction_coef`` in runs made before the ``contraction`` group) and any
+other setting that differs between runs (except the seed and logging
 settings); each group reports the mean and the standard deviation over its runs (population std,
 like the per-episode std of the evaluation). The table is printed and written to
 ``<dir>/results.md`` (or ``--out``). ``--plot`` also draws the score (normalized score, else success
 rate) and the sampler sensitivity of every group as bars with the std as error bars, one colour per
-``contraction_coef``, so CDP stands beside its baseline. Works for the runs of
+``contraction.coef``, so CDP stands beside its baseline. Works for the runs of
 ``examples/offline_rl/edp_cdp.py`` and of ``examples/imitation/dbc_cdp.py``.
 """
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from torchrl_cdp.runs import AlgoSpec
+from torchrl_cdp.runs import LEGACY_CONTRACTION_KEYS, AlgoSpec
 from torchrl_cdp.training import read_scalars
 
 METRICS = {  # column title: logged metric
@@ -57,7 +58,11 @@ def find_runs(root: Path) -> list[Path]:
 
 def run_record(run_dir: Path, last: int) -> dict:
     config = flatten(OmegaConf.to_container(OmegaConf.load(run_dir / ".hydra" / "config.yaml"), resolve=False))
-    config["loss.contraction_coef"] = float(config["loss.contraction_coef"])  # `=0` and `=0.0` are one group
+    if "contraction.coef" not in config:  # a run made before the contraction group: loss.contraction_coef, ...
+        for old, key in LEGACY_CONTRACTION_KEYS.items():
+            if f"loss.{old}" in config:
+                config[f"contraction.{key}"] = config.pop(f"loss.{old}")
+    config["contraction.coef"] = float(config["contraction.coef"])  # `=0` and `=0.0` are one group
     scalars = read_scalars(run_dir)
     values = {}
     for title, name in METRICS.items():
@@ -79,7 +84,7 @@ def fmt(values: list[float]) -> str:
 
 
 def _order(key: tuple) -> tuple:
-    """Groups by dataset, then by increasing contraction_coef, then the other settings."""
+    """Groups by dataset, then by increasing contraction.coef, then the other settings."""
     return tuple((0, float(v), "") if isinstance(v, (int, float)) else (1, 0.0, str(v)) for v in key)
 
 
@@ -107,7 +112,7 @@ def group_records(records: list[dict]) -> tuple[list[str], dict[tuple, list[dict
     varying = [key for key in keys
                if len({repr(r["config"].get(key)) for r in records}) > 1
                and not any(key == k or (k.endswith(".") and key.startswith(k)) for k in IGNORED)]
-    always = ["dataset", "loss.contraction_coef"]
+    always = ["dataset", "contraction.coef"]
     group_keys = always + [k for k in varying if k not in always]
     groups: dict[tuple, list[dict]] = {}
     for record in records:
@@ -116,14 +121,14 @@ def group_records(records: list[dict]) -> tuple[list[str], dict[tuple, list[dict
 
 
 def plot(records: list[dict], path: Path) -> None:
-    """Bars of mean +- std per group for the score and the sampler sensitivity, coloured by contraction_coef."""
+    """Bars of mean +- std per group for the score and the sampler sensitivity, coloured by contraction.coef."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     group_keys, groups = group_records(records)
-    coef_index = group_keys.index("loss.contraction_coef")
+    coef_index = group_keys.index("contraction.coef")
     coefs = sorted({key[coef_index] for key in groups})
     settings = sorted({key[:coef_index] + key[coef_index + 1:] for key in groups}, key=_order)
     score = next((t for t in ("normalized score", "success rate") if any(t in r["values"] for r in records)), None)
@@ -143,7 +148,7 @@ def plot(records: list[dict], path: Path) -> None:
                 means.append(float(np.mean(values)) if values else np.nan)
                 stds.append(float(np.std(values)) if values else 0.0)
             x = np.arange(len(settings)) + (j - (len(coefs) - 1) / 2) * width
-            ax.bar(x, means, width, yerr=stds, capsize=3, label=f"contraction_coef {coef}")
+            ax.bar(x, means, width, yerr=stds, capsize=3, label=f"contraction.coef {coef}")
         ax.set_xticks(np.arange(len(settings)), labels, rotation=15, ha="right", fontsize=8)
         ax.set_ylabel(metric)
         ax.grid(axis="y", alpha=0.3)

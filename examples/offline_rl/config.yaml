@@ -8,11 +8,15 @@
 # UMaze dataset (generated on first use, about 20 s), 3000 gradient steps with 128-wide diffusion networks,
 # evaluated every 1000 steps: a few minutes, no network needed (measured: README.md beside this file). Keys
 # marked "EDP:" differ from EDP's setting for that reason; the paper's tasks run EDP's settings from
-# sota-check/run_edp_cdp_<task>.sh (200k steps, eval every 20k; ALGOS=... adds the baselines).
+# sota-check/run_edp_cdp_<task>.sh (200k steps, eval every 20k; ALGOS=... adds the baselines). A new row (e.g.
+# TorchRL's FQL): an algo/<name>.yaml declaring algo.* (its algo.loss names a builder in edp_cdp.py's BUILDERS) and
+# its own knobs in a section of this file, as bc, iql and idql have.
 
 defaults:
   - _self_
-  - algo: cdp
+  - algo: cdp             # the row: algo/<name>.yaml, which declares what it is (algo.*) and sets its gamma
+  - contraction: default  # the term's form: contraction/<preset>.yaml (default, none, frobenius, eigen,
+                          # frobenius_x0, rayleigh_x0), each key a torchrl_cdp.ContractionConfig field
 
 dataset: pointmaze/umaze  # pointmaze/{umaze,medium,large}: local dataset made on first use (replay_buffer.pointmaze_*);
                           # a Minari id (D4RL/kitchen/complete-v2, D4RL/antmaze/medium-play-v1: `minari download <id>`);
@@ -59,14 +63,6 @@ network:
   sampling_temperature: 0.5  # scale of the initial noise at evaluation (EDP: 0.5); training samples with 1
 
 loss:
-  contraction_coef: 0.1   # gamma; 0 gives plain EDP (paper Table 6 has the best gamma per task); algo/*.yaml set it
-                          # (cdp 0.1, the others 0); > 0 on dql or idql puts CDP on top of them; bc and iql refuse it
-  contraction_type: step_map  # one of torchrl_cdp.contraction.CONTRACTION_TYPES; step_map is a hinge, 0 while every
-                              # solver step contracts by more than beta; the authors' code: frobenius_x0
-  contraction_threshold: 0.1  # beta
-  contraction_time_fraction: 0.1  # penalise the late 10% of diffusion time (the authors' offline-RL setting)
-  num_power_iterations: 3
-  contraction_batch_size: null  # penalise only this many samples per batch (cost control); null: all
   action_approximation: true  # the actor's Q term on a one-step a0 from a noised dataset action (EDP); false: on
                               # the whole sampling chain, differentiated through every step (Diffusion-QL)
   eta: 0.1                # weight of the Q term (EDP: MuJoCo 1, AntMaze medium play/diverse 2/3, Kitchen 0.005);
@@ -81,7 +77,7 @@ logger:
   backend: csv            # csv (run folder/logs), tensorboard, wandb, or "" for none
   project_name: torchrl_cdp
   group_name: null
-  exp_name: null          # null: <algo>_<dataset>_seed<seed> (edp_..., not cdp_..., when contraction_coef is 0)
+  exp_name: null          # null: <algo.name>_<dataset>_seed<seed>
   mode: online            # wandb mode: online, offline or disabled
   log_interval: 100       # training metrics: means over this many steps
   eval_iter: 1000         # evaluate every this many steps, and at the end
@@ -114,8 +110,8 @@ idql:                     # IDQL (Hansen-Estruch et al. 2023): IQL's critic and 
   value_num_layers: 2
 
 compile:
-  compile: false          # torch.compile the update step; EDP only (contraction_coef 0): the contraction term needs
-                          # double backward, which torch.compile does not support
+  compile: false          # torch.compile the update step; only with contraction.coef=0: the contraction term
+                          # needs double backward, which torch.compile does not support
   compile_mode: null      # null: "reduce-overhead", or "default" with cudagraphs (as TorchRL's sota-implementations)
   cudagraphs: false       # CUDA graphs (tensordict.nn.CudaGraphModule), CUDA only
 

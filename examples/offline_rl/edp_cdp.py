@@ -41,6 +41,7 @@ from torchrl.objectives import BCLoss, IQLLoss, SoftUpdate, ValueEstimators, gro
 from tqdm.auto import tqdm
 
 from torchrl_cdp import ContractiveDiffusionActor, EDPLoss, QSelectionActor, make_qvalue_network
+from torchrl_cdp.contraction import ContractionConfig
 from torchrl_cdp.checkpoint import get_rng_state, load_state_into, set_rng_state, state_of
 from torchrl_cdp.data import (
     ObservationNormStats,
@@ -166,20 +167,12 @@ def make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device) -> Contr
         denoiser_kwargs={"hidden_dim": cfg.network.hidden_dim, "num_layers": cfg.network.num_layers}).to(device)
 
 
-def contraction_kwargs(cfg) -> dict:
-    return {"contraction_coef": float(cfg.loss.contraction_coef), "contraction_type": cfg.loss.contraction_type,
-            "contraction_threshold": cfg.loss.contraction_threshold,
-            "contraction_time_fraction": cfg.loss.contraction_time_fraction,
-            "num_power_iterations": cfg.loss.num_power_iterations,
-            "contraction_batch_size": cfg.loss.contraction_batch_size}
-
-
-def build_edp(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+def build_edp(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_spec, device) -> Agent:
     """edp, cdp and dql: ``EDPLoss`` (one-step or whole-chain Q term), twin Q, EMA actor through ``QSelectionActor``."""
     actor = make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device)
     qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
     loss = EDPLoss(actor, qvalue, eta=cfg.loss.eta, action_approximation=cfg.loss.action_approximation,
-                   max_q_backup=cfg.loss.max_q_backup, **contraction_kwargs(cfg))
+                   max_q_backup=cfg.loss.max_q_backup, contraction=contraction)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     policy = QSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.network.num_candidates,
                                        temperature=cfg.network.weight_temperature)
@@ -190,13 +183,14 @@ def build_edp(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
                  loss.actor_network)
 
 
-def build_idql(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+def build_idql(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_spec, device) -> Agent:
     """idql: ``IDQLLoss`` (IQL critic and V, diffusion BC actor), EMA actor through ``IDQLSelectionActor``."""
     actor = make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device)
     qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
     value = make_value_network(obs_dim, hidden_dim=cfg.idql.value_hidden_dim,
                                num_layers=cfg.idql.value_num_layers).to(device)
-    loss = IDQLLoss(actor, qvalue, value, expectile=cfg.idql.expectile, **contraction_kwargs(cfg))
+    loss = IDQLLoss(actor, qvalue, value, expectile=cfg.idql.expectile,
+                    contraction=contraction)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     policy = IDQLSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.idql.num_candidates,
                                           weighting=cfg.idql.weighting, temperature=cfg.idql.temperature)
@@ -209,7 +203,7 @@ def build_idql(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
                  loss.actor_network)
 
 
-def build_iql(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+def build_iql(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_spec, device) -> Agent:
     """iql: TorchRL's ``IQLLoss`` on a Tanh-Gaussian actor, twin Q and V, evaluated at the actor's deterministic
     sample. The loss shares the actor's parameters (TorchRL's functional copy holds none), so the policy is the
     actor itself, as in TorchRL's IQL example."""
@@ -227,7 +221,7 @@ def build_iql(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
                  SoftUpdate(loss, tau=1.0 - cfg.loss.ema_decay), actor, ExplorationType.DETERMINISTIC)
 
 
-def build_bc(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
+def build_bc(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_spec, device) -> Agent:
     """bc: TorchRL's ``BCLoss`` (MSE) on a deterministic tanh MLP, evaluated as it is (it shares the loss's
     parameters, as the IQL actor does)."""
     actor = make_bc_actor(obs_dim, action_dim, action_spec, hidden_dim=cfg.bc.hidden_dim,
@@ -237,18 +231,20 @@ def build_bc(cfg, obs_dim, action_dim, action_spec, device) -> Agent:
                  ExplorationType.DETERMINISTIC)
 
 
-# algo.loss -> the builder of that loss's networks, optimiser groups and evaluation policy; a new row is an
+# algo.loss -> the builder of that loss's networks, optimiser groups and evaluation policy, called as
+# builder(cfg, contraction, obs_dim, action_dim, action_spec, device) -> Agent (contraction: the one
+# ContractionConfig of the run; its coef is 0 for a row without a sampler, algo_spec sees to it). A new row is an
 # algo/<name>.yaml naming its loss here (and a builder when the loss is new)
 BUILDERS = {"bc": build_bc, "iql": build_iql, "edp": build_edp, "idql": build_idql}
 
 
-def algo_spec(cfg: DictConfig) -> runs.AlgoSpec:
+def algo_spec(cfg: DictConfig, contraction: ContractionConfig) -> runs.AlgoSpec:
     """The algorithm of ``algo/<name>.yaml`` (picked by ``algo=<name>``), checked against gamma before any work."""
     spec = runs.resolve_algo(cfg.algo, Path(__file__).parent / "algo", "offline")
     if spec.loss not in BUILDERS:
         raise ValueError(f"algo={spec.name}: algo.loss={spec.loss!r} has no builder in this script; expected one "
                          f"of {sorted(BUILDERS)}")
-    spec.check_coef(float(cfg.loss.contraction_coef), "loss.contraction_coef")
+    spec.check_coef(contraction.coef)
     return spec
 
 
@@ -258,8 +254,8 @@ def main(cfg: DictConfig) -> float | None:
     device = torch.device(cfg.network.device or ("cuda:0" if torch.cuda.is_available() else "cpu"))
     if cfg.network.num_threads:
         torch.set_num_threads(cfg.network.num_threads)
-    coef = float(cfg.loss.contraction_coef)
-    spec = algo_spec(cfg)
+    contraction = ContractionConfig.from_dict(cfg.contraction)  # the term's settings, for every loss
+    spec = algo_spec(cfg, contraction)
 
     # --- run folder: a resumed checkpoint brings its folder, observation statistics and history ---
     run = runs.open_run_folder(HydraConfig.get().runtime.output_dir, cfg.resume, config, resumable_keys=RESUMABLE_KEYS,
@@ -300,7 +296,7 @@ def main(cfg: DictConfig) -> float | None:
         diagnostic_obs = transitions["observation"][pick[: cfg.logger.diagnostic_states]].to(device)
 
     # --- the algorithm: networks, loss, optimiser groups, target updater, evaluation policy ---
-    agent = BUILDERS[spec.loss](cfg, obs_dim, action_dim, action_spec, device)
+    agent = BUILDERS[spec.loss](cfg, contraction, obs_dim, action_dim, action_spec, device)
     loss_module = agent.loss
 
     # --- optimiser: Adam per network; the actor's lr (and EDP's critic's) decays with a cosine to 0 at the end ---
@@ -346,10 +342,10 @@ def main(cfg: DictConfig) -> float | None:
         return loss_td.detach()
 
     if cfg.compile.compile:
-        if coef > 0:  # the contraction loss differentiates a Jacobian
-            raise ValueError("compile.compile=true needs loss.contraction_coef=0: the contraction term needs double "
+        if contraction.enabled:  # the contraction loss differentiates a Jacobian
+            raise ValueError("compile.compile=true needs contraction.coef=0: the contraction term needs double "
                              "backward, which torch.compile (aot_autograd) does not support (torch "
-                             f"{torch.__version__}); got loss.contraction_coef={coef}")
+                             f"{torch.__version__}); got contraction.coef={contraction.coef}")
         mode = cfg.compile.compile_mode or ("default" if cfg.compile.cudagraphs else "reduce-overhead")
         update = torch.compile(update, mode=mode)
     if cfg.compile.cudagraphs:
@@ -383,7 +379,7 @@ def main(cfg: DictConfig) -> float | None:
         progress.update(1)
 
         if runs.due(step, cfg.logger.log_interval, total_steps):
-            means = accumulator.means(skip=runs.CONTRACTION_ONLY if coef == 0 else ())
+            means = accumulator.means(skip=() if contraction.enabled else runs.CONTRACTION_ONLY)
             history.log(step, {**{f"train/{k}": v for k, v in means.items()}, "train/lr": scheduler.get_last_lr()[0],
                                "train/steps_per_s": accumulator.steps_per_s()})
             postfix["loss"] = f"{sum(means[key] for key in agent.loss_keys):.3g}"
@@ -405,7 +401,8 @@ def main(cfg: DictConfig) -> float | None:
         plot_curves(history, curves, title)
     final = history.final_eval()
     runs.write_summary(run.path, exp_name, {
-        "algo": spec.name, "dataset": str(cfg.dataset), "dataset_id": dataset_name, "contraction_coef": coef,
+        "algo": spec.name, "dataset": str(cfg.dataset), "dataset_id": dataset_name,
+        "contraction_coef": contraction.coef, "contraction": contraction.to_dict(),
         "seed": cfg.seed, "gradient_steps": step, "steps_this_session": step - start_step, "wall_time_s": wall_time,
         "final": final})
     eval_env.close()

@@ -19,6 +19,7 @@ replay_buffer:
 optim:
   lr: 1.0e-4
   lr_schedule: constant
+contraction:
+  coef: 0.0
 loss:
-  contraction_coef: 0.0
   ema_decay: 0.0

@@ -1,5 +1,5 @@
 # @package _global_
-# CDP (the default): DBC's residual-MLP denoiser with the contraction term, gamma = loss.contraction_coef (0.01);
+# CDP (the default): DBC's residual-MLP denoiser with the contraction term, gamma = contraction.coef (0.01);
 # the base config.yaml is this row (an 8-step chunk, 4 executed, on CPU; DBC's MLP: 1 and 1).
 # Paper Table 2: the MLP counterpart of CDP-DiT / CDP-Unet (the project's CPU default).
 algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every field, not inherited)
@@ -11,3 +11,6 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every fi
   actor: diffusion
   uses_contraction: true
   baseline: dbc
+contraction:
+  coef: 0.01              # gamma. The paper's Table 5: low-dim lift/can/square/transport 0.01/0.1/1.0/0.1,
+                          # image lift/can 0.01/0.001

@@ -1,5 +1,5 @@
 # @package _global_
-# CDP-DiT (paper Table 2): dbc_dit with the contraction term at the default gamma (loss.contraction_coef).
+# CDP-DiT (paper Table 2): dbc_dit with the contraction term at the cdp row's gamma (contraction.coef).
 defaults:
   - dbc_dit
   - _self_
@@ -12,5 +12,5 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every fi
   actor: diffusion
   uses_contraction: true
   baseline: dbc_dit
-loss:
-  contraction_coef: 0.01  # config.yaml's default gamma (dbc_dit sets 0)
+contraction:
+  coef: 0.01  # the cdp row's gamma (dbc_dit sets 0)

@@ -1,5 +1,5 @@
 # @package _global_
-# CDP-Unet (paper Table 2): dp_unet with the contraction term at the default gamma (loss.contraction_coef).
+# CDP-Unet (paper Table 2): dp_unet with the contraction term at the cdp row's gamma (contraction.coef).
 defaults:
   - dp_unet
   - _self_
@@ -12,5 +12,5 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every fi
   actor: diffusion
   uses_contraction: true
   baseline: dp_unet
-loss:
-  contraction_coef: 0.01  # config.yaml's default gamma (dp_unet sets 0)
+contraction:
+  coef: 0.01  # the cdp row's gamma (dp_unet sets 0)

@@ -12,5 +12,5 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every fi
   actor: diffusion
   uses_contraction: false
   baseline: null
-loss:
-  contraction_coef: 0.0
+contraction:
+  coef: 0.0

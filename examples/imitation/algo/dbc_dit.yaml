@@ -16,5 +16,5 @@ replay_buffer:
   obs_steps: 2
   horizon: 16
   action_steps: 8
-loss:
-  contraction_coef: 0.0
+contraction:
+  coef: 0.0

@@ -9,5 +9,5 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec)
   actor: diffusion
   uses_contraction: true
   baseline: edp
-loss:
-  contraction_coef: 0.1
+contraction:
+  coef: 0.1

@@ -11,8 +11,9 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec)
   actor: diffusion
   uses_contraction: false
   baseline: null
+contraction:
+  coef: 0.0
 loss:
-  contraction_coef: 0.0
   action_approximation: false
 network:
   prediction: epsilon

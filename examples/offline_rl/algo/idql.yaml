@@ -11,8 +11,8 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec)
   actor: diffusion
   uses_contraction: false
   baseline: null
-loss:
-  contraction_coef: 0.0
+contraction:
+  coef: 0.0
 network:
   prediction: epsilon
   beta_max: 10.0

@@ -10,5 +10,5 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec)
   actor: gaussian
   uses_contraction: false
   baseline: null
-loss:
-  contraction_coef: 0.0
+contraction:
+  coef: 0.0

@@ -1,0 +1,11 @@
+# The contraction term's form: torchrl_cdp.ContractionConfig's fields (docs/examples.md, "The contraction
+# group"); gamma (coef) is the algo's (algo/*.yaml), or contraction.coef=... on the command line.
+# default: the package's default penalty, step_map: a hinge on the solver step map's largest singular value,
+# 0 while every step contracts by more than beta.
+type: step_map
+threshold: 0.1            # beta
+num_power_iterations: 3
+time_fraction: 1.0        # every diffusion time (the authors' imitation setting)
+batch_size: 64            # penalise this many samples per batch (cost control on CPU); null: all (the paper)
+estimator: auto           # auto (exact Jacobians up to 16 action dims, else matrix-free), exact or matrix_free
+num_probes: 1             # Hutchinson probes of the matrix-free Frobenius estimators
