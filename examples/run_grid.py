@@ -22,7 +22,8 @@ The algorithms are the ``algo/<name>.yaml`` rows of the family (``--algos`` pick
 each runs with its own file's settings. On an imitation task the contractive rows (``algo.uses_contraction``)
 get the task's gamma (:data:`TASK_GAMMA`: the paper's Table 5 for Lift, PickPlaceCan; ``--gamma`` overrides it)
 in a multirun of their own; the offline rows keep their algo file's gamma unless ``--gamma`` is given. Runs go
-to ``OUT_DIR/<setting>`` (offline) or ``OUT_DIR/<task>/<setting>/{baselines,contractive}`` (imitation);
+to ``OUT_DIR/[<task>/]<setting>[/baselines|/contractive]`` (the task level with more than one task, the groups
+when the contractive rows get a gamma of their own);
 ``key=value`` arguments are Hydra overrides for every run. Two runs at a time (``--jobs``), one thread each.
 ``--dry-run`` prints the commands (one line each, shell-quoted) instead of running them.
 """
@@ -104,13 +105,13 @@ def commands(family: str, grid_name: str, out: str, overrides: list[str], *, alg
     for task in task_names:
         task_gamma = gamma if gamma is not None else (TASK_GAMMA[task] if task else None)
         for setting in _names(settings, grid.settings):
-            folder = f"{out}/{setting}" if task is None else f"{out}/{task}/{setting}"
+            folder = f"{out}/{task}/{setting}" if len(task_names) > 1 else f"{out}/{setting}"
             dataset = f"dataset={grid.datasets}" if task is None else f"dataset=scripted/{task}"
             groups = [("", rows, [])]
             if task_gamma is not None:  # the contractive rows get the gamma, in a multirun of their own
                 groups = [("/baselines", [r for r in rows if not specs[r].uses_contraction], []),
                           ("/contractive", [r for r in rows if specs[r].uses_contraction],
-                           [f"loss.contraction_coef={task_gamma:g}"])]
+                           [f"contraction.coef={task_gamma:g}"])]
             for suffix, members, gamma_args in groups:
                 if not members:
                     continue

@@ -34,7 +34,7 @@ NUM_DEMOS = 4
 TINY = [
     f"replay_buffer.scripted_demos={NUM_DEMOS}", "replay_buffer.batch_size=16", "network.hidden_dim=32",
     "network.dit.d_model=32", "network.dit.num_layers=1", "network.dit.num_heads=2", "network.unet.down_dims=[16,32]",
-    "network.unet.step_embed_dim=16", "gmm.hidden_dim=32", "network.num_steps=3", "loss.contraction_batch_size=4",
+    "network.unet.step_embed_dim=16", "gmm.hidden_dim=32", "network.num_steps=3", "contraction.batch_size=4",
     "loss.ema_start=2", "logger.eval_episodes=2", "logger.eval_envs=2", "env.max_episode_steps=20",
     "logger.diagnostic_states=2", "logger.progress_bar=false", "logger.log_interval=5",
 ]
@@ -103,7 +103,7 @@ def test_every_algo_composes_and_builds_its_row(algo):
     denoiser, sampler, (obs_steps, horizon, action_steps), gamma = ROWS[algo]
     rb, net = row.replay_buffer, row.network
     assert row.algo.name == algo and (rb.obs_steps, rb.horizon, rb.action_steps) == (obs_steps, horizon, action_steps)
-    assert row.loss.contraction_coef == gamma
+    assert row.contraction.coef == gamma
     if sampler is not None:
         assert (net.denoiser, net.prediction) == (denoiser, "epsilon")
         assert (net.solver, net.num_steps, net.schedule, net.time_spacing, net.num_extra_steps) == sampler
@@ -140,7 +140,7 @@ def test_every_algo_composes_and_builds_its_row(algo):
 
 
 def test_command_line_overrides_beat_the_algo_files():
-    assert compose_config(["algo=dbc", "loss.contraction_coef=0.1"]).loss.contraction_coef == 0.1
+    assert compose_config(["algo=dbc", "contraction.coef=0.1"]).contraction.coef == 0.1
     cfg = compose_config(["algo=dp_unet", "network.num_steps=10", "replay_buffer.horizon=8"])
     assert (cfg.network.num_steps, cfg.replay_buffer.horizon, cfg.network.solver) == (10, 8, "ddpm")
     assert compose_config([]).algo.name == "cdp"  # the default row: the config as it was before the switch
@@ -150,21 +150,21 @@ def test_unknown_algo_and_contraction_on_bc_gmm_are_clear_errors(tmp_path, robom
     with pytest.raises(MissingConfigException, match=r"Could not find 'algo/bc_gmn'(.|\n)*bc_gmm"):
         compose_config(["algo=bc_gmn"])
     with pytest.raises(ValueError, match=r"algo=bc_gmm has no diffusion sampler to contract: "
-                                         r"loss.contraction_coef must be 0, got 0.01"):
-        run_in_process(["algo=bc_gmm", "loss.contraction_coef=0.01"], tmp_path / "run", robomimic_root)
+                                         r"contraction.coef must be 0, got 0.01"):
+        run_in_process(["algo=bc_gmm", "contraction.coef=0.01"], tmp_path / "run", robomimic_root)
     with pytest.raises(ValueError, match=r"algo.name must be one of \['bc_gmm', 'dp_dit', .*'cdp'\].*got 'dp'"):
         run_in_process(["algo.name=dp"], tmp_path / "run", robomimic_root)
     # a CDP row without its term is its baseline under the CDP name: said, not forbidden (a gamma sweep may hold 0)
-    with pytest.warns(UserWarning, match="algo=cdp_unet with loss.contraction_coef=0 trains dp_unet but records"), \
+    with pytest.warns(UserWarning, match="algo=cdp_unet with contraction.coef=0 trains dp_unet but records"), \
             pytest.raises(ValueError, match="obs must be"):
-        run_in_process(["algo=cdp_unet", "loss.contraction_coef=0", "obs=depth"], tmp_path / "run", robomimic_root)
+        run_in_process(["algo=cdp_unet", "contraction.coef=0", "obs=depth"], tmp_path / "run", robomimic_root)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo, extra", [
     ("bc_gmm", ["optim.lr=1e-3"]),
     ("dp_unet", []),
-    ("cdp_dit", ["loss.contraction_type=frobenius_x0"]),
+    ("cdp_dit", ["contraction.type=frobenius_x0"]),
 ])
 def test_a_few_seeded_steps_and_an_evaluation_in_robosuite(tmp_path, robomimic_root, algo, extra):
     run_dir = tmp_path / "run"
@@ -261,10 +261,10 @@ def test_sota_check_runs_the_requested_table2_rows_with_their_own_settings():
     assert [next(a for a in c if a.startswith("hydra.sweep.dir=")) for c in mlp] == [
         "hydra.sweep.dir=/tmp/out/square_lowdim_mlp/dbc", "hydra.sweep.dir=/tmp/out/square_lowdim_mlp/cdp"]
     dbc, cdp = (sota_config(c) for c in mlp)
-    assert (dbc.algo.name, dbc.loss.contraction_coef, cdp.algo.name, cdp.loss.contraction_coef) == ("dbc", 0, "cdp", 1.0)
+    assert (dbc.algo.name, dbc.contraction.coef, cdp.algo.name, cdp.contraction.coef) == ("dbc", 0, "cdp", 1.0)
     assert (cdp.network.hidden_dim, cdp.replay_buffer.horizon, cdp.replay_buffer.batch_size, cdp.optim.lr) == (
         512, 1, 512, 1e-3)
-    assert cdp.loss.contraction_type == "frobenius_x0" and cdp.loss.contraction_batch_size is None
+    assert cdp.contraction.type == "frobenius_x0" and cdp.contraction.batch_size is None
     assert [sota_config(c).algo.name for c in sota_commands("run_dbc_cdp_lift_lowdim_dit.sh")] == ["dbc_dit", "cdp_dit"]
     # every Table 2 column of an entry, in the paper's order, each in its own folder of the entry's
     commands = sota_commands("run_dbc_cdp_can_lowdim_dit.sh", "table2")
@@ -274,7 +274,7 @@ def test_sota_check_runs_the_requested_table2_rows_with_their_own_settings():
     for name, cfg in rows.items():
         assert cfg.dataset == "/data/rm/can/ph/low_dim_v15.hdf5" and cfg.optim.gradient_steps == 200000
         assert cfg.logger.eval_episodes == 50 and cfg.resume is True
-        assert cfg.loss.contraction_coef == (0.1 if name.startswith("cdp") else 0.0)  # Table 5: can low-dim 0.1
+        assert cfg.contraction.coef == (0.1 if name.startswith("cdp") else 0.0)  # Table 5: can low-dim 0.1
     gmm = rows["bc_gmm"]  # robomimic's BC-GMM
     assert (gmm.gmm.hidden_dim, gmm.gmm.num_layers, gmm.gmm.num_modes, gmm.replay_buffer.batch_size) == (1024, 2, 5, 100)
     assert (gmm.replay_buffer.obs_steps, gmm.replay_buffer.horizon, gmm.optim.lr, gmm.loss.ema_decay) == (1, 1, 1e-4, 0)

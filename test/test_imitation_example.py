@@ -31,7 +31,7 @@ SCRIPT = ROOT / "examples" / "imitation" / "dbc_cdp.py"
 NUM_DEMOS = 4
 TINY = [
     f"replay_buffer.scripted_demos={NUM_DEMOS}", "replay_buffer.batch_size=32", "network.hidden_dim=32",
-    "network.num_steps=4", "network.num_extra_steps=2", "loss.contraction_batch_size=16", "loss.ema_start=5",
+    "network.num_steps=4", "network.num_extra_steps=2", "contraction.batch_size=16", "loss.ema_start=5",
     "logger.eval_episodes=2", "logger.eval_envs=2", "env.max_episode_steps=20", "logger.diagnostic_states=4",
     "logger.progress_bar=false",
 ]
@@ -128,7 +128,7 @@ def test_short_run_writes_logs_checkpoint_plot_and_summary(smoke_run, robomimic_
     assert all(value == 2 for _, value in scalars["eval/num_episodes"])
     assert {"loss", "ema", "optimizer", "scheduler", "step", "world_size", "process_states", "config", "obs_stats",
             "action_normalizer", "history", "logger"} <= set(state)
-    assert state["step"] == 40 and state["config"]["loss"]["contraction_coef"] == 0.01
+    assert state["step"] == 40 and state["config"]["contraction"]["coef"] == 0.01
     assert state["obs_stats"]["mean"].shape == (19,) and state["action_normalizer"]["low"].shape == (7,)
     assert [path.name for path in CheckpointManager(run_dir / "checkpoints").checkpoints()] == [
         "ckpt_00000020.pt", "ckpt_00000040.pt"]
@@ -273,7 +273,7 @@ def test_image_observations_with_a_dit_denoiser(tmp_path):
     run_dir = tmp_path / "run"
     # 2 scripted demos with 84x84 agentview + eye-in-hand images, a CPU-sized ResNet-18 per camera, a small DiT
     proc = run_script([f"hydra.run.dir={run_dir}", "obs=image", "network.denoiser=dit",
-                       "replay_buffer.scripted_demos=2", "network.image_width=0.125", "replay_buffer.batch_size=4", "loss.contraction_batch_size=2",
+                       "replay_buffer.scripted_demos=2", "network.image_width=0.125", "replay_buffer.batch_size=4", "contraction.batch_size=2",
                        "optim.gradient_steps=6", "logger.log_interval=3", "logger.eval_iter=6",
                        "logger.checkpoint_interval=6", "logger.eval_episodes=1", "logger.eval_envs=1",
                        "env.max_episode_steps=10", "logger.diagnostic_states=2", "network.num_steps=3",
@@ -359,7 +359,7 @@ def test_image_observations_need_an_image_dataset(tmp_path, robomimic_root):
     (["obs=pixels"], "obs must be 'lowdim' or 'image', got 'pixels'"),
     (["env.name=stack"], "env.name must be one of \\['can', 'lift', 'square', 'transport'\\] or null"),
     (["network.denoiser=transformer", "logger.eval_episodes=0"], "unknown denoiser 'transformer'"),
-    (["loss.contraction_type=spectral", "logger.eval_episodes=0"], "unknown contraction_type 'spectral'; expected"),
+    (["contraction.type=spectral", "logger.eval_episodes=0"], "unknown contraction type 'spectral'; expected"),
 ])
 def test_bad_settings_are_clear_errors(tmp_path, robomimic_root, overrides, match):
     with pytest.raises(ValueError, match=match):
@@ -369,7 +369,7 @@ def test_bad_settings_are_clear_errors(tmp_path, robomimic_root, overrides, matc
 @pytest.mark.slow
 def test_resume_with_other_settings_names_them(smoke_run, robomimic_root):
     run_dir = smoke_run[0]
-    with pytest.raises(ValueError, match=r"other settings \(loss.contraction_coef: 0.01 -> 0.1\)"):
+    with pytest.raises(ValueError, match=r"other settings \(contraction.coef: 0.01 -> 0.1\)"):
         run_in_process([f"hydra.run.dir={run_dir}", "optim.gradient_steps=40", "logger.log_interval=10",
                         "logger.eval_iter=20", "logger.checkpoint_interval=20", "resume=true",
-                        "loss.contraction_coef=0.1"], run_dir, robomimic_root)
+                        "contraction.coef=0.1"], run_dir, robomimic_root)

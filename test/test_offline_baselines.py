@@ -119,7 +119,7 @@ def test_algo_switch_builds_each_rows_loss_and_policy(algo):
     assert isinstance(agent.policy, expected_policy[algo])
     assert (agent.diffusion_actor is not None) == (algo in DIFFUSION)
     assert (agent.exploration_type is ExplorationType.DETERMINISTIC) == (algo in ("bc", "iql"))
-    assert (float(cfg.loss.contraction_coef) > 0) == (algo == "cdp")
+    assert (float(cfg.contraction.coef) > 0) == (algo == "cdp")
     if algo == "dql":  # Diffusion-QL: the Q term on the chain, 5 DDPM steps, epsilon prediction, "vp" schedule
         assert agent.loss.action_approximation is False
         actor = agent.diffusion_actor
@@ -143,11 +143,11 @@ def test_algo_switch_builds_each_rows_loss_and_policy(algo):
 
 def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
     assert example.algo_spec(composed([])).name == "cdp"
-    assert example.algo_spec(composed(["algo=edp", "loss.contraction_coef=0.1"])).name == "edp"
-    assert example.algo_spec(composed(["algo=dql", "loss.contraction_coef=0.1"])).name == "dql"  # CDP on top of DQL
+    assert example.algo_spec(composed(["algo=edp", "contraction.coef=0.1"])).name == "edp"
+    assert example.algo_spec(composed(["algo=dql", "contraction.coef=0.1"])).name == "dql"  # CDP on top of DQL
     # the CDP row without its term trains EDP under the CDP name: said, not renamed
-    with pytest.warns(UserWarning, match="algo=cdp with loss.contraction_coef=0 trains edp but records the run as cdp"):
-        assert example.algo_spec(composed(["loss.contraction_coef=0"])).name == "cdp"
+    with pytest.warns(UserWarning, match="algo=cdp with contraction.coef=0 trains edp but records the run as cdp"):
+        assert example.algo_spec(composed(["contraction.coef=0"])).name == "cdp"
     with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql', 'dql', 'edp', 'idql', 'cdp'\]"):
         example.algo_spec(composed(["algo.name=td3"]))
     with pytest.raises(ValueError, match=r"algo.loss='td3' has no builder in this script; expected one of \['bc', "
@@ -159,9 +159,9 @@ def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
 
 @pytest.mark.parametrize("algo", ["bc", "iql"])
 def test_contraction_on_a_policy_without_sampler_is_a_clear_error(algo, tmp_path):
-    with pytest.raises(ValueError, match=f"algo={algo} has no diffusion sampler to contract: loss.contraction_coef "
+    with pytest.raises(ValueError, match=f"algo={algo} has no diffusion sampler to contract: contraction.coef "
                                          "must be 0, got 0.1"):
-        run_in_process([f"algo={algo}", "loss.contraction_coef=0.1"], tmp_path / "run")
+        run_in_process([f"algo={algo}", "contraction.coef=0.1"], tmp_path / "run")
     assert not (tmp_path / "run" / "checkpoints").exists()  # refused before any work
 
 
@@ -337,9 +337,9 @@ def test_sota_check_algos_knob_runs_every_row_with_its_domain_settings(task, dom
     base = f"/tmp/out/{task}"
     assert list(commands) == [f"{base}/{a}" for a in ("bc", "iql", "dql", "edp", "idql", "cdp")]  # ALGOS's order
     edp, cdp = commands[f"{base}/edp"], commands[f"{base}/cdp"]
-    assert float(cdp["loss.contraction_coef"]) > 0 and "loss.contraction_coef" not in edp  # algo/edp.yaml: 0
+    assert float(cdp["contraction.coef"]) > 0 and "contraction.coef" not in edp  # algo/edp.yaml: 0
     assert {k: v for k, v in edp.items() if k not in ("hydra.sweep.dir", "algo")} == {
-        k: v for k, v in cdp.items() if k not in ("hydra.sweep.dir", "algo", "loss.contraction_coef")}
+        k: v for k, v in cdp.items() if k not in ("hydra.sweep.dir", "algo", "contraction.coef")}
     expectile, temperature = {"antmaze": ("0.9", "10.0"), "kitchen": ("0.7", "0.5"), "mujoco": ("0.7", "3.0")}[domain]
     iql = commands[f"{base}/iql"]
     assert (iql["iql.expectile"], iql["iql.temperature"]) == (expectile, temperature)
@@ -349,7 +349,7 @@ def test_sota_check_algos_knob_runs_every_row_with_its_domain_settings(task, dom
     assert (dql.get("loss.max_q_backup") == "true") == (domain == "antmaze")
     for folder, args in commands.items():
         assert args["seed"] == "0,1,2" and args["optim.gradient_steps"] == "200000" and args["resume"] == "true"
-        assert folder.endswith("/" + args["algo"]) and ("loss.contraction_coef" in args) == (args["algo"] == "cdp")
+        assert folder.endswith("/" + args["algo"]) and ("contraction.coef" in args) == (args["algo"] == "cdp")
         # every override names a key of the example's config: compose it (a sweep's first value)
         overrides = [f"{k}={v.split(',')[0]}" for k, v in args.items() if not k.startswith("hydra")]
         with initialize_config_dir(str(SCRIPT.parent), version_base="1.3"):
@@ -361,7 +361,7 @@ def test_sota_check_default_pair_and_unknown_algo():
     proc = _dry_run("kitchen_mixed", "")  # unset: EDP and CDP
     assert proc.returncode == 0, proc.stderr
     assert list(_commands(proc.stdout)) == ["/tmp/out/kitchen_mixed/edp", "/tmp/out/kitchen_mixed/cdp"]
-    assert _commands(proc.stdout)["/tmp/out/kitchen_mixed/cdp"]["loss.contraction_coef"] == "100.0"  # Table 6
+    assert _commands(proc.stdout)["/tmp/out/kitchen_mixed/cdp"]["contraction.coef"] == "100.0"  # Table 6
     proc = _dry_run("kitchen_mixed", "cdp,td3")
     assert proc.returncode != 0 and proc.stdout == ""
     assert "unknown algo td3 in ALGOS=cdp,td3 (expected a comma list of bc, iql, dql, edp, idql, cdp)" in proc.stderr

@@ -78,7 +78,7 @@ def test_smoke_run_logs_checkpoint_and_plot(smoke_run, minari_root):
     assert check_scalars(read_scalars(run_dir), required, final_step=60) == []
     assert {"loss", "optimizer", "scheduler", "sample_generator", "step", "rng", "obs_stats", "config",
             "history"} <= set(state)
-    assert state["step"] == 60 and state["config"]["loss"]["contraction_coef"] == 0.1
+    assert state["step"] == 60 and state["config"]["contraction"]["coef"] == 0.1
     assert any(key.startswith("target_actor_network_params") for key in state["loss"])  # the EMA actor
     assert state["obs_stats"]["mean"].shape == (8,)
     assert [path.name for path in CheckpointManager(run_dir / "checkpoints").checkpoints()] == [
@@ -98,7 +98,7 @@ def test_short_seeded_run_lowers_the_q_loss(smoke_run):
 def test_resume_to_a_longer_run_and_after_sigkill(tmp_path, minari_root):
     run_dir = tmp_path / "run"
     common = [f"hydra.run.dir={run_dir}", "logger.log_interval=10", "logger.checkpoint_interval=20",
-              "logger.eval_iter=100", "seed=1", "loss.contraction_coef=0"]
+              "logger.eval_iter=100", "seed=1", "contraction.coef=0"]
     first = run_script([*common, "optim.gradient_steps=100"], minari_root)
     assert first.returncode == 0, first.stderr[-4000:]
     # resume to 2N, killed (SIGKILL) mid-run after a checkpoint past N
@@ -151,7 +151,7 @@ def test_resume_between_two_log_rows_logs_what_an_uninterrupted_run_logs(tmp_pat
 def test_joblib_sweep_over_coef_and_seed_then_aggregate(tmp_path, minari_root):
     sweep = tmp_path / "multirun"
     proc = run_script(["-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}",
-                       "loss.contraction_coef=0,0.1", "seed=0,1", "optim.gradient_steps=20",
+                       "contraction.coef=0,0.1", "seed=0,1", "optim.gradient_steps=20",
                        "logger.log_interval=10", "logger.eval_iter=20", "logger.checkpoint_interval=20"], minari_root)
     assert proc.returncode == 0, proc.stderr[-4000:]
     runs = sorted(p.parent.parent for p in sweep.rglob(".hydra/config.yaml"))
@@ -198,5 +198,5 @@ def test_hdf5_dataset_needs_an_env_name(tmp_path):
 
 def test_compile_with_the_contraction_term_is_a_clear_error(tmp_path, minari_root, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
-    with pytest.raises(ValueError, match="compile.compile=true needs loss.contraction_coef=0"):
+    with pytest.raises(ValueError, match="compile.compile=true needs contraction.coef=0"):
         run_in_process(["compile.compile=true"], tmp_path / "run")

@@ -203,6 +203,27 @@ def test_imitation_column_order_old_labels_and_gamma_per_task(tmp_path, capsys):
     assert "CDP-DiT 0.01 (scripted/lift), 0.1 (scripted/can)" in text
 
 
+def test_runs_that_declare_their_algo_are_labelled_by_it_not_by_gamma(tmp_path, capsys):
+    def declared(name, seed, *, coef, title, order, actor="diffusion"):
+        config = offline_config(None, seed)
+        del config["loss"]["contraction_coef"]  # today's configs: the contraction group
+        config["contraction"] = {"coef": coef, "type": "step_map"}
+        config["algo"] = {"name": name, "family": "offline", "title": title, "order": order, "loss": "edp",
+                          "actor": actor, "uses_contraction": name == "cdp", "baseline": None}
+        return config
+
+    for seed in range(2):
+        # algo=cdp with gamma 0 stays CDP; a row no algo file knows takes its title and actor from its config
+        write_run(tmp_path / f"cdp{seed}", declared("cdp", seed, coef=0.0, title="CDP", order=6), metrics(50.0))
+        write_run(tmp_path / f"new{seed}", declared("fql", seed, coef=0.0, title="FQL", order=7, actor="gaussian"),
+                  metrics(70.0))
+    code, text, err = run_main(["offline", tmp_path], capsys)
+    assert code == 0, err
+    score, sensitivity = tables(text)
+    assert score[0][1:] == ["CDP", "FQL"] and sensitivity[0][1:] == ["CDP", "FQL"]
+    assert sensitivity[1][2] == "-" and sensitivity[1][1].strip("*") == cell([0.5, 0.5], 3)
+
+
 def test_runs_differing_in_another_setting_are_an_error_or_split(tmp_path, capsys):
     write_run(tmp_path / "a", offline_config("cdp", 0, coef=0.1, steps=100), metrics(30.0, steps=100))
     write_run(tmp_path / "b", offline_config("cdp", 1, coef=0.1, steps=200), metrics(40.0, steps=200))
@@ -335,11 +356,11 @@ def test_offline_grids_dry_run(tmp_path):
     assert args["dataset"] == "pointmaze/umaze,pointmaze/medium" and args["seed"] == "0,1,2"
     assert (args["replay_buffer.data_fraction"], args["replay_buffer.action_noise"]) == ("1.0", "0.0")
     assert args["logger.eval_iter"] == "3000"  # the results grid's evaluation, so its EDP / CDP runs fit in
-    assert "loss.contraction_coef" not in args  # each algo file sets its gamma
+    assert "contraction.coef" not in args  # each algo file sets its gamma
     for algo in algos:
         cfg = composed("offline_rl", [a if not a.startswith("algo=") else f"algo={algo}" for a in train])
         assert cfg.algo.name == algo and cfg.optim.gradient_steps == 3000
-        assert (float(cfg.loss.contraction_coef) > 0) == (algo == "cdp")
+        assert (float(cfg.contraction.coef) > 0) == (algo == "cdp")
     assert table[:3] == ["python", "examples/paper_tables.py", "offline"]
     assert table[3:] == [str(out), "--out", f"{out}/paper_table.md", "--plot", f"{out}/paper_table.png"]
     proc, commands = dry_run("offline", "baselines", out, "--algos", "bc,iql,dql,idql", "--extra-dirs",
@@ -376,14 +397,14 @@ def test_imitation_grids_dry_run(tmp_path):
         assert command[:3] == ["python", "examples/imitation/dbc_cdp.py", "-m"]
         assert args["hydra.sweep.dir"] == f"{out}/{task}/full/{group}" and args["seed"] == "0,1,2"
         assert (args["logger.eval_iter"], args["logger.eval_episodes"]) == ("2500", "20")
-        assert args.get("loss.contraction_coef") == (gamma[task] if group == "contractive" else None)
+        assert args.get("contraction.coef") == (gamma[task] if group == "contractive" else None)
         for algo in members:
             cfg = composed("imitation", [a if not a.startswith("algo=") else f"algo={algo}" for a in command])
             assert cfg.algo.name == algo
-            assert float(cfg.loss.contraction_coef) == (float(gamma[task]) if group == "contractive" else 0.0)
+            assert float(cfg.contraction.coef) == (float(gamma[task]) if group == "contractive" else 0.0)
     assert table[:4] == ["python", "examples/paper_tables.py", "imitation", str(out)]
     proc, commands = dry_run("imitation", "baselines", out, "--algos", "cdp,dbc", "--tasks", "can", "--gamma", "1.0")
-    assert [(overrides(c)["algo"], overrides(c).get("loss.contraction_coef")) for c in commands[:-1]] == [
+    assert [(overrides(c)["algo"], overrides(c).get("contraction.coef")) for c in commands[:-1]] == [
         ("dbc", None), ("cdp", "1")]
     proc, _ = dry_run("imitation", "baselines", out, "--tasks", "transport")
     assert proc.returncode == 2 and "unknown task 'transport'" in proc.stderr
@@ -391,6 +412,6 @@ def test_imitation_grids_dry_run(tmp_path):
     proc, commands = dry_run("imitation", "results", out)
     *train, table = commands
     assert [(overrides(c)["hydra.sweep.dir"], overrides(c)["algo"]) for c in train] == [
-        (f"{out}/lift/{s}/{g}", a) for s in ("full", "data10", "noisy") for g, a in (("baselines", "dbc"),
-                                                                                      ("contractive", "cdp"))]
+        (f"{out}/{s}/{g}", a) for s in ("full", "data10", "noisy") for g, a in (("baselines", "dbc"),
+                                                                                 ("contractive", "cdp"))]
     assert table[1] == "examples/offline_rl/aggregate.py"

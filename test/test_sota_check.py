@@ -103,13 +103,13 @@ def test_task_scripts_run_the_papers_settings():
                               env={**os.environ, "DRY_RUN": "1", "D4RL_DIR": "/data/d4rl", "OUT": "/tmp/out"})
         assert proc.returncode == 0, proc.stderr
         edp, args = (dict(arg.split("=", 1) for arg in line.split() if "=" in arg) for line in proc.stdout.splitlines())
-        assert (edp["algo"], args["algo"]) == ("edp", "cdp") and "loss.contraction_coef" not in edp  # EDP: gamma 0
-        assert float(args["loss.contraction_coef"]) == TABLE6[task]
+        assert (edp["algo"], args["algo"]) == ("edp", "cdp") and "contraction.coef" not in edp  # EDP: gamma 0
+        assert float(args["contraction.coef"]) == TABLE6[task]
         assert args["optim.gradient_steps"] == "200000" and args["logger.eval_iter"] == "20000"
         assert args["resume"] == "true" and args["hydra.sweep.dir"] == f"/tmp/out/{task}/cdp"
         assert edp["hydra.sweep.dir"] == f"/tmp/out/{task}/edp"
         assert (args["network.hidden_dim"], args["optim.actor_lr"], args["loss.ema_every"]) == ("256", "3e-4", "5")
-        assert args["loss.contraction_type"] == "frobenius_x0"
+        assert args["contraction"] == "frobenius_x0"
         family = task.split("_")[0]
         eta = ETA.get(task, ETA.get(family, 1.0))
         assert float(args["loss.eta"]) == eta
@@ -183,12 +183,12 @@ def test_imitation_task_scripts_run_the_papers_settings():
             args = dict(arg.split("=", 1) for arg in line.split() if "=" in arg)
             assert args["algo"] == algo and args["hydra.sweep.dir"] == f"/tmp/out/{entry}/{algo}"
             if algo.startswith("cdp"):
-                assert float(args["loss.contraction_coef"]) == TABLE2_GAMMA[entry]
-                assert args["loss.contraction_type"] == "frobenius_x0"
-                assert args["loss.contraction_time_fraction"] == "1.0"
-                assert args["loss.contraction_batch_size"] == "null"
+                assert float(args["contraction.coef"]) == TABLE2_GAMMA[entry]
+                assert args["contraction"] == "frobenius_x0"
+                assert args["contraction.time_fraction"] == "1.0"
+                assert args["contraction.batch_size"] == "null"
             else:  # the algo file's gamma 0
-                assert "loss.contraction_coef" not in args
+                assert "contraction.coef" not in args
             assert args["seed"] == "0,1,2" and args["resume"] == "true"
             assert args["optim.gradient_steps"] == "200000" and args["logger.eval_iter"] == "20000"
             assert args["dataset"] == f"/data/rm/{task}/ph/{'low_dim' if obs == 'lowdim' else 'image'}_v15.hdf5"

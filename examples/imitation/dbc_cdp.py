@@ -7,13 +7,15 @@ from the dataset's env_args -> the row's actor and loss (``algo=NAME``, :func:`m
 diffusion actor with a residual-MLP, DiT-1d or UNet denoiser and ``DBCLoss`` with the contraction term, or a
 Gaussian-mixture actor and TorchRL's ``BCLoss``; one ResNet-18 per camera with ``obs=image``) -> optimiser,
 schedule, EMA -> logger and checkpoints -> training loop with periodic evaluation (EMA actor, action chunks
-executed with a receding horizon, success rate) -> plot and summary. Config: ``config.yaml`` beside it, the
-rows in ``algo/``.
+executed with a receding horizon, success rate) -> plot and summary; the run scaffolding (run folder, resume,
+logger, history, checkpoint entries, plot, summary) is ``torchrl_cdp.runs``, shared with the offline example.
+Config: ``config.yaml`` beside it, the rows in ``algo/`` (each declares what it is), the contraction term's
+form in ``contraction/`` (one ``ContractionConfig`` per run; docs/examples.md).
 
     python examples/imitation/dbc_cdp.py                               # CDP on scripted Lift demos, CPU, no network
     python examples/imitation/dbc_cdp.py algo=dbc                      # plain DBC (gamma 0)
     python examples/imitation/dbc_cdp.py algo=dp_unet                  # Diffusion Policy (UNet); also dp_dit, bc_gmm, ...
-    python examples/imitation/dbc_cdp.py dataset=$ROBOMIMIC_DIR/can/ph/low_dim_v15.hdf5 loss.contraction_coef=0.1
+    python examples/imitation/dbc_cdp.py dataset=$ROBOMIMIC_DIR/can/ph/low_dim_v15.hdf5 contraction.coef=0.1
     python examples/imitation/dbc_cdp.py dataset=$ROBOMIMIC_DIR/lift/ph/image_v15.hdf5 obs=image network.denoiser=dit
     torchrun --standalone --nproc_per_node 2 examples/imitation/dbc_cdp.py hydra.run.dir=runs/ddp  # data-parallel
     python examples/imitation/dbc_cdp.py hydra.run.dir=runs/a resume=true     # continue a killed run

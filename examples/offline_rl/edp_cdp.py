@@ -2,15 +2,19 @@
 of the paper's Table 1 (BC, IQL, Diffusion-QL, EDP, IDQL), one switch ``algo=...`` on the same data and
 evaluation.
 
-Reads top to bottom: dataset -> evaluation env -> the algorithm's networks, loss, optimiser groups, target
-updater and evaluation policy (one ``build_*`` function per algorithm, picked by ``algo.name``) -> cosine
-schedule -> logger and checkpoints -> training loop with periodic evaluation -> plot and summary. Config:
-``config.yaml`` beside it, with ``algo/<name>.yaml`` for what each row sets.
+Reads top to bottom: the row (``algo/<name>.yaml`` declares it) and the contraction term (one
+``ContractionConfig`` from the ``contraction`` group) -> run folder and resume -> dataset -> evaluation env ->
+the algorithm's networks, loss, optimiser groups, target updater and evaluation policy (one ``build_*``
+function per loss, picked by ``algo.loss``) -> cosine schedule -> logger and checkpoints -> training loop with
+periodic evaluation -> plot and summary; the run scaffolding is ``torchrl_cdp.runs``, shared with the
+imitation example. Config: ``config.yaml`` beside it, ``algo/<name>.yaml`` for what each row sets and
+``contraction/<preset>.yaml`` for the term's form (docs/examples.md).
 
     python examples/offline_rl/edp_cdp.py                              # CDP on local PointMaze UMaze, CPU
-    python examples/offline_rl/edp_cdp.py algo=edp                     # plain EDP (= loss.contraction_coef=0)
+    python examples/offline_rl/edp_cdp.py algo=edp                     # plain EDP (CDP with contraction.coef=0)
     python examples/offline_rl/edp_cdp.py algo=iql iql.expectile=0.9   # a baseline: bc, iql, dql, edp, idql
-    python examples/offline_rl/edp_cdp.py algo=dql loss.contraction_coef=0.1   # CDP on top of Diffusion-QL
+    python examples/offline_rl/edp_cdp.py algo=dql contraction.coef=0.1  # CDP on top of Diffusion-QL
+    python examples/offline_rl/edp_cdp.py contraction=frobenius_x0       # the authors' loss (contraction/)
     python examples/offline_rl/edp_cdp.py dataset=D4RL/kitchen/complete-v2      # after `minari download ...`
     python examples/offline_rl/edp_cdp.py dataset=/data/hopper_medium_replay-v2.hdf5 env.name=Hopper-v5
     bash sota-check/run_edp_cdp_kitchen_complete.sh                    # the paper's settings for a task
