@@ -23,6 +23,8 @@ from omegaconf import open_dict
 from tensordict import TensorDict
 
 from torchrl_cdp.checkpoint import load_checkpoint
+from torchrl_cdp.contraction import ContractionConfig
+from torchrl_cdp.runs import LEGACY_CONTRACTION_KEYS
 from torchrl_cdp.training import check_scalars, config_differences, read_scalars
 
 pytest.importorskip("robosuite")
@@ -109,10 +111,11 @@ def test_every_algo_composes_and_builds_its_row(algo):
         assert (net.solver, net.num_steps, net.schedule, net.time_spacing, net.num_extra_steps) == sampler
     cfg = compose_config([f"algo={algo}", *TINY])  # the same row with tiny networks and 3 solver steps
     torch.manual_seed(0)
-    actor, loss = EXAMPLE.make_actor_and_loss(cfg, (horizon, 7), 19)
+    contraction = ContractionConfig.from_dict(cfg.contraction)
+    actor, loss = EXAMPLE.make_actor_and_loss(cfg, contraction, (horizon, 7), 19)
     batch = TensorDict({"observation": torch.randn(6, obs_steps, 19), "action": torch.rand(6, horizon, 7) * 2 - 1}, [6])
     out = loss(batch)
-    spec = EXAMPLE.algo_spec(cfg)
+    spec = EXAMPLE.algo_spec(cfg, contraction)
     assert (spec.name, spec.family, spec.diffusion) == (algo, "imitation", algo != "bc_gmm")
     assert spec.uses_contraction == algo.startswith("cdp") and (spec.baseline is None) == (not spec.uses_contraction)
     assert EXAMPLE.loss_terms(spec) == tuple(k for k in out.keys() if k.startswith("loss_"))
@@ -137,6 +140,16 @@ def test_every_algo_composes_and_builds_its_row(algo):
     with torch.no_grad():
         acted = actor.eval()(TensorDict({"observation": torch.randn(3, obs_steps, 19)}, [3]))["action"]
     assert acted.shape == (3, horizon, 7) and bool((acted.abs() <= 1).all())
+
+
+@pytest.mark.parametrize("preset, kind", [("default", "step_map"), ("none", "step_map"), ("frobenius", "frobenius"),
+                                          ("eigen", "eigen"), ("frobenius_x0", "frobenius_x0"),
+                                          ("rayleigh_x0", "rayleigh_x0")])
+def test_contraction_presets_keep_the_imitation_settings_and_the_rows_gamma(preset, kind):
+    for algo, gamma in (("cdp", 0.01), ("cdp_unet", 0.01), ("dbc_dit", 0.0)):
+        contraction = ContractionConfig.from_dict(compose_config([f"algo={algo}", f"contraction={preset}"]).contraction)
+        assert contraction.type == kind and contraction.coef == (0.0 if preset == "none" else gamma)
+        assert (contraction.time_fraction, contraction.batch_size) == (1.0, 64)  # every diffusion time; CPU cost
 
 
 def test_command_line_overrides_beat_the_algo_files():
@@ -224,8 +237,11 @@ def _tensors(state, prefix=""):
 
 def test_runs_made_before_the_switch_resume_under_their_row():
     current = EXAMPLE.OmegaConf.to_container(compose_config(["algo=cdp_dit"]), resolve=True)
-    old = {key: value for key, value in current.items() if key not in ("algo", "gmm")}
+    # the config of that script: no algo, GMM, UNet or time grid keys, the contraction settings under loss
+    old = {key: value for key, value in current.items() if key not in ("algo", "gmm", "contraction")}
     old["network"] = {k: v for k, v in current["network"].items() if k not in ("unet", "time_spacing")}
+    legacy = {new: old_key for old_key, new in LEGACY_CONTRACTION_KEYS.items() if old_key != "num_probes"}
+    old["loss"] = {**current["loss"], **{legacy[k]: v for k, v in current["contraction"].items() if k in legacy}}
     upgraded = EXAMPLE.upgrade_legacy_config(old, current)
     assert upgraded["algo"] == current["algo"] and upgraded["network"]["time_spacing"] == "logsnr"
     assert config_differences(upgraded, current) == []

@@ -22,6 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import BCLoss, IQLLoss, SoftUpdate, ValueEstimators
 
 from torchrl_cdp import EDPLoss, QSelectionActor
+from torchrl_cdp.contraction import ContractionConfig
 from torchrl_cdp.checkpoint import load_checkpoint
 from torchrl_cdp.modules import make_qvalue_network
 from torchrl_cdp.modules import offline_baselines
@@ -68,6 +69,11 @@ def composed(overrides, run_dir=None):
     return cfg
 
 
+def spec_of(cfg):
+    """The example's row for a composed config (and the contraction term it is checked against)."""
+    return example.algo_spec(cfg, ContractionConfig.from_dict(cfg.contraction))
+
+
 def run_in_process(overrides, run_dir):
     """``main`` of the script in this process on the composed config (no interpreter start-up)."""
     return example.main.__wrapped__(composed(overrides, run_dir))
@@ -108,10 +114,12 @@ def _transitions(n=256, obs_dim=3, seed=0):
 def test_algo_switch_builds_each_rows_loss_and_policy(algo):
     cfg = composed([f"algo={algo}"])
     assert cfg.algo.name == algo
-    spec = example.algo_spec(cfg)
+    spec = spec_of(cfg)
     assert (spec.name, spec.family, spec.diffusion, spec.uses_contraction) == (algo, "offline", algo in DIFFUSION,
                                                                               algo == "cdp")
-    agent = example.BUILDERS[spec.loss](cfg, 4, 2, _spec(), torch.device("cpu"))
+    contraction = ContractionConfig.from_dict(cfg.contraction)
+    agent = example.BUILDERS[spec.loss](cfg, contraction, 4, 2, _spec(), torch.device("cpu"))
+    assert getattr(agent.loss, "contraction", contraction) == contraction  # the one config, passed down
     expected_loss = {"bc": BCLoss, "iql": IQLLoss, "dql": EDPLoss, "edp": EDPLoss, "idql": IDQLLoss, "cdp": EDPLoss}
     assert type(agent.loss) is expected_loss[algo]
     expected_policy = {"bc": torch.nn.Module, "iql": torch.nn.Module, "dql": QSelectionActor, "edp": QSelectionActor,
@@ -142,19 +150,46 @@ def test_algo_switch_builds_each_rows_loss_and_policy(algo):
 
 
 def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
-    assert example.algo_spec(composed([])).name == "cdp"
-    assert example.algo_spec(composed(["algo=edp", "contraction.coef=0.1"])).name == "edp"
-    assert example.algo_spec(composed(["algo=dql", "contraction.coef=0.1"])).name == "dql"  # CDP on top of DQL
+    assert spec_of(composed([])).name == "cdp"
+    assert spec_of(composed(["algo=edp", "contraction.coef=0.1"])).name == "edp"
+    assert spec_of(composed(["algo=dql", "contraction.coef=0.1"])).name == "dql"  # CDP on top of DQL
     # the CDP row without its term trains EDP under the CDP name: said, not renamed
     with pytest.warns(UserWarning, match="algo=cdp with contraction.coef=0 trains edp but records the run as cdp"):
-        assert example.algo_spec(composed(["contraction.coef=0"])).name == "cdp"
+        assert spec_of(composed(["contraction.coef=0"])).name == "cdp"
     with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql', 'dql', 'edp', 'idql', 'cdp'\]"):
-        example.algo_spec(composed(["algo.name=td3"]))
+        spec_of(composed(["algo.name=td3"]))
     with pytest.raises(ValueError, match=r"algo.loss='td3' has no builder in this script; expected one of \['bc', "
                                          r"'edp', 'idql', 'iql'\]"):
-        example.algo_spec(composed(["algo.loss=td3"]))
+        spec_of(composed(["algo.loss=td3"]))
     with pytest.raises(ValueError, match="algo.actor must be one of"):
-        example.algo_spec(composed(["algo.actor=flow"]))
+        spec_of(composed(["algo.actor=flow"]))
+
+
+PRESETS = {"default": "step_map", "none": "step_map", "frobenius": "frobenius", "eigen": "eigen",
+           "frobenius_x0": "frobenius_x0", "rayleigh_x0": "rayleigh_x0"}
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_contraction_presets_are_contraction_configs_with_the_offline_time_fraction(preset):
+    cfg = composed([f"contraction={preset}"])
+    contraction = ContractionConfig.from_dict(cfg.contraction)  # every key a field, nothing else
+    assert contraction.type == PRESETS[preset] and contraction.time_fraction == 0.1  # the authors' offline setting
+    assert contraction.coef == (0.0 if preset == "none" else 0.1)  # the form is the preset's, gamma the algo's
+    assert (contraction.threshold, contraction.batch_size, contraction.estimator) == (0.1, None, "auto")
+    assert ContractionConfig.from_dict(composed([f"contraction={preset}", "algo=edp"]).contraction).coef == 0.0
+
+
+def test_every_contraction_field_is_an_override_and_bad_values_are_clear_errors(tmp_path):
+    cfg = composed(["contraction.estimator=matrix_free", "contraction.num_probes=2", "contraction.coef=1.0",
+                    "contraction.batch_size=16", "contraction.type=frobenius_x0"])
+    assert ContractionConfig.from_dict(cfg.contraction) == ContractionConfig(
+        coef=1.0, type="frobenius_x0", threshold=0.1, num_power_iterations=3, time_fraction=0.1, batch_size=16,
+        estimator="matrix_free", num_probes=2)
+    with pytest.raises(ValueError, match="unknown contraction type 'spectral'"):
+        run_in_process(["contraction.type=spectral"], tmp_path / "run")
+    with pytest.raises(ValueError, match=r"time_fraction must be in \(0, 1\], got 0.0"):
+        run_in_process(["contraction.time_fraction=0"], tmp_path / "run")
+    assert not (tmp_path / "run" / "checkpoints").exists()  # refused before any work
 
 
 @pytest.mark.parametrize("algo", ["bc", "iql"])

@@ -73,6 +73,7 @@ from torchrl_cdp.modules.gmm import make_gmm_actor
 from torchrl_cdp.nn import ObservationEncoder
 from torchrl_cdp import runs
 from torchrl_cdp.training import config_value as _get
+from torchrl_cdp.training import contraction_coef
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
 RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "network.device", "network.num_threads",
@@ -281,7 +282,7 @@ def loss_terms(spec: runs.AlgoSpec) -> tuple[str, ...]:
 
 def legacy_algo_name(config: dict) -> str:
     """The row of a run made before ``algo=`` existed: ``cdp`` / ``dbc`` by its gamma, ``_dit`` with a DiT."""
-    name = "cdp" if float(_get(config, "loss.contraction_coef") or 0) > 0 else "dbc"
+    name = "cdp" if contraction_coef(config) > 0 else "dbc"
     return f"{name}_dit" if _get(config, "network.denoiser") == "dit" else name
 
 
