@@ -302,7 +302,7 @@ def test_offline_baselines_docstrings_and_bad_arguments():
 def _dql_loss(num_steps, eta=1.0, action_approximation=False):
     cfg = composed(["algo=dql", f"network.num_steps={num_steps}"])
     torch.manual_seed(0)
-    agent = example.build_edp(cfg, 3, 2, _spec(), torch.device("cpu"))
+    agent = example.build_edp(cfg, ContractionConfig.from_dict(cfg.contraction), 3, 2, _spec(), torch.device("cpu"))
     agent.loss.eta = eta
     agent.loss.action_approximation = action_approximation
     return agent.loss
