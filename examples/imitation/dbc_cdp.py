@@ -60,8 +60,7 @@ from torchrl_cdp.data import (
     load_robomimic,
     make_robomimic_replay_buffer,
 )
-from torchrl_cdp.data.scripted_demos import ROBOMIMIC_TASKS as SCRIPTED_TASKS
-from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset, robomimic_datasets_root
+from torchrl_cdp.experts import SCRIPTED_TASKS, ensure_robomimic_dataset, robomimic_datasets_root
 from torchrl_cdp.envs.robosuite import (
     ROBOMIMIC_TASKS,
     evaluate_chunked_policy,
