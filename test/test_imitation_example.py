@@ -227,6 +227,7 @@ def test_resume_between_two_log_rows_logs_what_an_uninterrupted_run_logs(tmp_pat
     for name in train:
         assert [step for step, _ in b[name]] == [10, 20, 30, 40], name
         assert b[name] == a[name], name
+    assert final_state(split)["process_states"][0]["log_sums"]["count"] == 0
 
 
 @pytest.mark.slow

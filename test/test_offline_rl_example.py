@@ -128,7 +128,7 @@ def test_resume_to_a_longer_run_and_after_sigkill(tmp_path, minari_root):
 @pytest.mark.slow
 def test_resume_between_two_log_rows_logs_what_an_uninterrupted_run_logs(tmp_path, minari_root, monkeypatch):
     # a checkpoint every 15 steps, a log row every 10: the checkpoint at 15 holds the sums of steps 11-15, which
-    # the resumed run's row at step 20 must average with steps 16-20 (the log accumulator is in the checkpoint)
+    # the resumed run's row at step 20 must average with steps 16-20 (the log sums are in the checkpoint)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
     common = ["seed=2", "optim.gradient_steps=40", "logger.log_interval=10", "logger.checkpoint_interval=15",
               "logger.eval_iter=40", "logger.keep_checkpoints=5"]
@@ -144,7 +144,7 @@ def test_resume_between_two_log_rows_logs_what_an_uninterrupted_run_logs(tmp_pat
     for name in train:
         assert [step for step, _ in b[name]] == [10, 20, 30, 40], name
         assert b[name] == a[name], name
-    assert load_checkpoint(split / "checkpoints" / "ckpt_00000040.pt")["log_accumulator"]["count"] == 0
+    assert load_checkpoint(split / "checkpoints" / "ckpt_00000040.pt")["extra_state"]["log_sums"]["count"] == 0
 
 
 @pytest.mark.slow

@@ -1,14 +1,12 @@
 """torchrl_cdp.runs, the run scaffolding of the example scripts: algorithm specs from the algo files, the
-log accumulator's checkpoint round trip, the resume check, the upgrade of older checkpoints' configs."""
+resume check, the upgrade of older checkpoints' configs."""
 import doctest
 from pathlib import Path
 
 import pytest
-import torch
-from tensordict import TensorDict
 
 from torchrl_cdp import runs
-from torchrl_cdp.checkpoint import CheckpointManager, load_checkpoint, state_of
+from torchrl_cdp.checkpoint import CheckpointManager
 from torchrl_cdp.contraction import ContractionConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,21 +47,6 @@ def test_bad_algo_nodes_and_gammas_are_clear_errors():
         runs.AlgoSpec.from_config(SPEC).check_coef(0.0)
     with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql'"):
         runs.resolve_algo({**SPEC, "name": "td3"}, ROOT / "examples" / "offline_rl" / "algo", "offline")
-
-
-def test_log_accumulator_travels_in_a_checkpoint(tmp_path):
-    acc = runs.LogAccumulator()
-    for value in (1.0, 2.0, 4.0):
-        acc.add(TensorDict({"loss_a": torch.tensor(value), "lambda_max": torch.tensor(-value)}, []), seconds=0.25)
-    manager = CheckpointManager(tmp_path, keep_last=None)
-    manager.save(3, state_of(log_accumulator=acc))  # weights-only loadable
-    restored = runs.LogAccumulator()
-    restored.load_state_dict(load_checkpoint(manager.latest())["log_accumulator"])
-    assert (restored.count, restored.train_time) == (3, 0.75)
-    assert restored.means() == acc.means() and list(restored.means(skip=runs.CONTRACTION_ONLY)) == ["loss_a"]
-    assert restored.means()["loss_a"] == pytest.approx(7 / 3)
-    restored.reset()
-    assert restored.state_dict() == {"sums": None, "count": 0, "train_time": 0.0}
 
 
 def test_resume_refuses_other_settings_and_upgrades_old_configs(tmp_path):

@@ -7,22 +7,16 @@ bottom and calls these ``make_*`` / run helpers for what every training run need
 - :func:`open_run_folder`: the run folder, its checkpoint manager and, with ``resume``, the checkpoint to
   continue from, refused when the settings differ;
 - :func:`seed_everything`, :func:`make_logger`, :class:`MetricHistory` (the logged rows, kept in the
-  checkpoint), :class:`LogAccumulator` (the running sums between two log rows, kept in the checkpoint so
-  that a resumed run logs what an uninterrupted one would), :func:`run_checkpoint_entries`;
+  checkpoint), :func:`run_checkpoint_entries`; the running sums between two log rows are
+  :class:`torchrl_cdp.checkpoint.RunningSums`, kept in the checkpoint too;
 - :func:`median_sampler_sensitivity` (the evaluation diagnostic), :func:`plot_history`,
   :func:`write_summary`.
 
 Example:
-    >>> acc = LogAccumulator()
-    >>> from tensordict import TensorDict
-    >>> acc.add(TensorDict({"loss": torch.tensor(1.0)}, []), seconds=0.5)
-    >>> acc.add(TensorDict({"loss": torch.tensor(3.0)}, []), seconds=0.5)
-    >>> acc.means(), acc.count, acc.train_time
-    ({'loss': 2.0}, 2, 1.0)
-    >>> restored = LogAccumulator()
-    >>> restored.load_state_dict(acc.state_dict())
-    >>> restored.means() == acc.means()
-    True
+    >>> spec = AlgoSpec.from_config({"name": "cdp", "family": "offline", "title": "CDP", "order": 6, "loss": "edp",
+    ...                              "actor": "diffusion", "uses_contraction": True, "baseline": "edp"})
+    >>> spec.diffusion, due(30, 10, 100), due(35, 10, 35)
+    (True, True, True)
 """
 from __future__ import annotations
 
@@ -36,12 +30,11 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
 from torchrl_cdp.checkpoint import CheckpointManager, load_checkpoint
 from torchrl_cdp.training import CDP_METRICS, config_differences, config_value, truncate_scalars
 
-__all__ = ["ACTOR_KINDS", "CONTRACTION_ONLY", "LEGACY_CONTRACTION_KEYS", "AlgoSpec", "LogAccumulator", "MetricHistory", "RunFolder",
+__all__ = ["ACTOR_KINDS", "CONTRACTION_ONLY", "LEGACY_CONTRACTION_KEYS", "AlgoSpec", "MetricHistory", "RunFolder",
            "cosine_decay", "due", "load_algo_specs", "make_logger", "matches", "median_sampler_sensitivity",
            "open_run_folder", "plot_history", "resolve_algo", "run_checkpoint_entries", "seed_everything",
            "upgrade_saved_config", "write_summary"]
@@ -307,44 +300,6 @@ class MetricHistory:
 
     def load_state_dict(self, state: Mapping) -> None:
         self.rows = {k: [tuple(r) for r in v] for k, v in state.items()}
-
-
-class LogAccumulator:
-    """The running sums of the loss outputs (and the training time) since the last log row.
-
-    Part of the checkpoint (:meth:`state_dict`): when the checkpoint interval is not a multiple of the log
-    interval, a resumed run's first log row then averages the same steps as an uninterrupted run's.
-    """
-
-    def __init__(self):
-        self.reset()
-
-    def reset(self) -> None:
-        self.sums: TensorDict | None = None
-        self.count = 0
-        self.train_time = 0.0
-
-    def add(self, loss_td: TensorDict, seconds: float) -> None:
-        """Add one step's (detached) loss outputs and the seconds it took."""
-        self.sums = loss_td.clone() if self.sums is None else self.sums + loss_td
-        self.count += 1
-        self.train_time += seconds
-
-    def means(self, skip: Sequence[str] = ()) -> dict[str, float]:
-        """The mean of each output over the steps added since the last reset, except ``skip``."""
-        return {k: float(v) for k, v in (self.sums / self.count).items() if k not in skip}
-
-    def steps_per_s(self) -> float:
-        return self.count / self.train_time
-
-    def state_dict(self) -> dict:
-        sums = None if self.sums is None else {k: v.clone() for k, v in self.sums.items()}
-        return {"sums": sums, "count": self.count, "train_time": self.train_time}
-
-    def load_state_dict(self, state: Mapping) -> None:
-        sums = state["sums"]
-        self.sums = None if sums is None else TensorDict(dict(sums), batch_size=[])
-        self.count, self.train_time = int(state["count"]), float(state["train_time"])
 
 
 def run_checkpoint_entries(step: int, config: dict, exp_name: str, history: MetricHistory, logger) -> dict:

@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 
 from torchrl_cdp import EMA, ContractiveDiffusionActor, DBCLoss
 from torchrl_cdp.contraction import ContractionConfig
-from torchrl_cdp.checkpoint import get_rng_state, load_state_into, set_rng_state, state_of
+from torchrl_cdp.checkpoint import RunningSums, get_rng_state, load_state_into, set_rng_state, state_of
 from torchrl_cdp.data import (
     ActionNormalizer,
     EpisodeWindowTransform,
@@ -507,10 +507,10 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
 
     scheduler = LambdaLR(optimizer, lr_factor)
 
-    # --- logger, history, log accumulator, restored state ---
+    # --- logger, history, log sums, restored state ---
     exp_name = state["exp_name"] if state is not None else (
         cfg.logger.exp_name or f"{spec.name}_{_slug(cfg.dataset)}_{cfg.obs}_seed{cfg.seed}")
-    step, accumulator = 0, runs.LogAccumulator()
+    step, log_sums = 0, RunningSums()  # this process's loss outputs since the last log row
     if state is not None:
         load_state_into(state, loss=loss_module, ema=ema, optimizer=optimizer, scheduler=scheduler)
         step = state["step"]
@@ -521,8 +521,8 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     if state is not None:
         mine = state["process_states"][procs.rank]
         sample_generator.set_state(mine["sample_generator"])
-        if "log_accumulator" in mine:  # checkpoints made before it was saved restart the sums
-            accumulator.load_state_dict(mine["log_accumulator"])
+        if "log_sums" in mine:  # checkpoints made before they were saved restart the sums
+            log_sums.load_state_dict(mine["log_sums"])
         set_rng_state(mine["rng"])  # last, so that nothing above shifts the draws that follow
     else:
         runs.seed_everything(process_seed(cfg.seed, procs.rank))
@@ -533,7 +533,7 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
     def save_checkpoint() -> None:
         # every process's random streams and log sums travel in rank 0's checkpoint, so each continues exactly
         streams = procs.gather({"rng": get_rng_state(), "sample_generator": sample_generator.get_state(),
-                                "log_accumulator": accumulator.state_dict()})
+                                "log_sums": log_sums.state_dict()})
         if procs.main:
             run.manager.save(step, {
                 **state_of(loss=loss_module, ema=ema, optimizer=optimizer, scheduler=scheduler),
@@ -558,20 +558,20 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
         step += 1
         if procs.main:  # the EMA lives on rank 0; the others receive it before each evaluation
             ema.update()
-        accumulator.add(loss_td.detach(), time.perf_counter() - tic)
+        log_sums.add(loss_td.detach(), seconds=time.perf_counter() - tic)
         progress.update(1)
 
         if runs.due(step, cfg.logger.log_interval, total_steps):
-            sums, count = accumulator.sums, accumulator.count
+            sums, count = log_sums.sums, log_sums.count
             names = sorted(k for k in sums.keys() if contraction.enabled or k not in runs.CONTRACTION_ONLY)
             local_loss = float(sums[terms[0]]) / count
             means = procs.sum(torch.stack([sums[k] for k in names]).double().cpu()) / (count * procs.world_size)
             history.log(step, {**{f"train/{k}": float(v) for k, v in zip(names, means)},
-                               "train/lr": scheduler.get_last_lr()[0], "train/steps_per_s": accumulator.steps_per_s()})
+                               "train/lr": scheduler.get_last_lr()[0], "train/steps_per_s": count / log_sums.seconds})
             postfix["loss"] = f"{float(means[names.index(terms[0])]):.3g}"
             progress.set_postfix(postfix)
-            session_train_time += accumulator.train_time
-            accumulator.reset()
+            session_train_time += log_sums.seconds
+            log_sums.reset()
         if cfg.logger.eval_episodes and runs.due(step, cfg.logger.eval_iter, total_steps):
             procs.broadcast_module(ema.module)
             metrics, episodes = evaluate(policy, eval_env, cfg, step, procs, shares[procs.rank], diagnostic)

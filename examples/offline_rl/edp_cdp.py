@@ -46,7 +46,7 @@ from tqdm.auto import tqdm
 
 from torchrl_cdp import ContractiveDiffusionActor, EDPLoss, QSelectionActor, make_qvalue_network
 from torchrl_cdp.contraction import ContractionConfig
-from torchrl_cdp.checkpoint import get_rng_state, load_state_into, set_rng_state, state_of
+from torchrl_cdp.checkpoint import RunningSums, get_rng_state, load_state_into, set_rng_state, state_of
 from torchrl_cdp.data import (
     ObservationNormStats,
     add_action_noise,
@@ -314,16 +314,16 @@ def main(cfg: DictConfig) -> float | None:
 
     scheduler = LambdaLR(optimizer, [cosine if decays else (lambda step: 1.0) for _, _, decays in agent.optim_groups])
 
-    # --- logger, history, log accumulator, restored state ---
+    # --- logger, history, log sums, restored state ---
     exp_name = state["exp_name"] if state is not None else (
         cfg.logger.exp_name or f"{spec.name}_{_slug(cfg.dataset)}_seed{cfg.seed}")
-    step, accumulator = 0, runs.LogAccumulator()
+    step, log_sums = 0, RunningSums()  # the loss outputs since the last log row, part of the checkpoint
+    run.manager.register_state("log_sums", log_sums)
     if state is not None:
         load_state_into(state, loss=loss_module, optimizer=optimizer, scheduler=scheduler,
                         sample_generator=sample_generator)
         step = state["step"]
-        if "log_accumulator" in state:  # checkpoints made before it was saved restart the sums
-            accumulator.load_state_dict(state["log_accumulator"])
+        run.manager.restore_registered(state, strict=False)  # older checkpoints have none: the sums restart
         run.resumed(step)
     logger = runs.make_logger(cfg.logger, run.path, exp_name, config, state)
     history = runs.MetricHistory(logger, state["history"] if state is not None else None)
@@ -334,7 +334,7 @@ def main(cfg: DictConfig) -> float | None:
         run.manager.save(step, {
             **state_of(loss=loss_module, optimizer=optimizer, scheduler=scheduler, sample_generator=sample_generator),
             **runs.run_checkpoint_entries(step, config, exp_name, history, logger),
-            "rng": get_rng_state(), "obs_stats": obs_stats.state_dict(), "log_accumulator": accumulator.state_dict(),
+            "rng": get_rng_state(), "obs_stats": obs_stats.state_dict(),
         })
 
     # --- one gradient step on every network (targets and schedule are stepped outside) ---
@@ -379,16 +379,17 @@ def main(cfg: DictConfig) -> float | None:
         step += 1
         update_targets()
         scheduler.step()
-        accumulator.add(loss_td, time.perf_counter() - tic)
+        log_sums.add(loss_td.clone(), seconds=time.perf_counter() - tic)  # a copy: CUDA graphs reuse the outputs
         progress.update(1)
 
         if runs.due(step, cfg.logger.log_interval, total_steps):
-            means = accumulator.means(skip=() if contraction.enabled else runs.CONTRACTION_ONLY)
+            means = {k: float(v / log_sums.count) for k, v in log_sums.sums.items()
+                     if contraction.enabled or k not in runs.CONTRACTION_ONLY}
             history.log(step, {**{f"train/{k}": v for k, v in means.items()}, "train/lr": scheduler.get_last_lr()[0],
-                               "train/steps_per_s": accumulator.steps_per_s()})
+                               "train/steps_per_s": log_sums.count / log_sums.seconds})
             postfix["loss"] = f"{sum(means[key] for key in agent.loss_keys):.3g}"
             progress.set_postfix(postfix)
-            accumulator.reset()
+            log_sums.reset()
         if runs.due(step, cfg.logger.eval_iter, total_steps):
             metrics = evaluate(agent, eval_env, cfg, step, ref, diagnostic_obs)
             history.log(step, metrics)

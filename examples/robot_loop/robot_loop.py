@@ -1,7 +1,7 @@
 """A robot control loop driven through the policy server: robosuite Lift, a chunked imitation policy.
 
 Reads top to bottom: (1) a chunked policy, trained here in a minute on scripted Lift demos
-(``torchrl_cdp.data.scripted_demos``, the data ``python -m torchrl_cdp.data.generate robomimic --task lift``
+(``torchrl_cdp.experts``, the data ``python -m torchrl_cdp.experts.generate robomimic --task lift``
 writes) unless ``--policy`` gives an exported one; (2) ``python -m torchrl_cdp.serve`` started on
 127.0.0.1 in a subprocess; (3) the episode loop, the robot's side: observation history ->
 :class:`~torchrl_cdp.serve.ActionQueue` (one server query per ``--action-steps`` steps, optional
@@ -28,7 +28,7 @@ import torch
 
 from torchrl_cdp import ContractiveDiffusionActor, DBCLoss
 from torchrl_cdp.data import ObservationNormStats, load_robomimic, make_robomimic_replay_buffer
-from torchrl_cdp.data.scripted_demos import ensure_robomimic_dataset
+from torchrl_cdp.experts import ensure_robomimic_dataset
 from torchrl_cdp.envs.robosuite import ROBOMIMIC_TASKS, make_robomimic_env
 from torchrl_cdp.export import export_policy, load_policy
 from torchrl_cdp.serve import ActionQueue, ObservationHistory, PolicyClient
