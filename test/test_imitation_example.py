@@ -31,7 +31,7 @@ SCRIPT = ROOT / "examples" / "imitation" / "dbc_cdp.py"
 NUM_DEMOS = 4
 TINY = [
     f"replay_buffer.scripted_demos={NUM_DEMOS}", "replay_buffer.batch_size=32", "network.hidden_dim=32",
-    "network.num_steps=4", "network.num_extra_steps=2", "loss.contraction_batch_size=16", "loss.ema_start=5",
+    "network.num_steps=4", "network.num_extra_steps=2", "contraction.batch_size=16", "loss.ema_start=5",
     "logger.eval_episodes=2", "logger.eval_envs=2", "env.max_episode_steps=20", "logger.diagnostic_states=4",
     "logger.progress_bar=false",
 ]
@@ -128,7 +128,7 @@ def test_short_run_writes_logs_checkpoint_plot_and_summary(smoke_run, robomimic_
     assert all(value == 2 for _, value in scalars["eval/num_episodes"])
     assert {"loss", "ema", "optimizer", "scheduler", "step", "world_size", "process_states", "config", "obs_stats",
             "action_normalizer", "history", "logger"} <= set(state)
-    assert state["step"] == 40 and state["config"]["loss"]["contraction_coef"] == 0.01
+    assert state["step"] == 40 and state["config"]["contraction"]["coef"] == 0.01
     assert state["obs_stats"]["mean"].shape == (19,) and state["action_normalizer"]["low"].shape == (7,)
     assert [path.name for path in CheckpointManager(run_dir / "checkpoints").checkpoints()] == [
         "ckpt_00000020.pt", "ckpt_00000040.pt"]
@@ -210,6 +210,27 @@ def test_run_killed_mid_way_and_resumed_equals_an_uninterrupted_run(tmp_path, ro
 
 
 @pytest.mark.slow
+def test_resume_between_two_log_rows_logs_what_an_uninterrupted_run_logs(tmp_path, robomimic_root):
+    # a checkpoint every 15 steps, a log row every 10: the resumed row at step 20 averages steps 11-20, as the
+    # uninterrupted run's does (each process's log sums travel in the checkpoint's process_states)
+    common = ["seed=1", "optim.gradient_steps=40", "logger.log_interval=10", "logger.checkpoint_interval=15",
+              "logger.eval_episodes=0", "logger.keep_checkpoints=5"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    run_in_process([*common, f"hydra.run.dir={straight}"], straight, robomimic_root)
+    run_in_process([*common, f"hydra.run.dir={split}"], split, robomimic_root)
+    for step in (30, 40):  # as if killed after the checkpoint at step 15
+        (split / "checkpoints" / f"ckpt_{step:08d}.pt").unlink()
+    run_in_process([*common, f"hydra.run.dir={split}", "resume=true"], split, robomimic_root)
+    a, b = read_scalars(straight), read_scalars(split)
+    train = [name for name in a if name.startswith("train/") and name != "train/steps_per_s"]
+    assert {"train/loss_diffusion", "train/loss_contraction", "train/lambda_max"} <= set(train)
+    for name in train:
+        assert [step for step, _ in b[name]] == [10, 20, 30, 40], name
+        assert b[name] == a[name], name
+    assert final_state(split)["process_states"][0]["log_sums"]["count"] == 0
+
+
+@pytest.mark.slow
 def test_data_parallel_under_torchrun_on_two_cpu_processes(tmp_path, robomimic_root):
     run_dir = tmp_path / "ddp"
     overrides = [f"hydra.run.dir={run_dir}", "optim.gradient_steps=20", "logger.log_interval=10",
@@ -253,7 +274,7 @@ def test_image_observations_with_a_dit_denoiser(tmp_path):
     run_dir = tmp_path / "run"
     # 2 scripted demos with 84x84 agentview + eye-in-hand images, a CPU-sized ResNet-18 per camera, a small DiT
     proc = run_script([f"hydra.run.dir={run_dir}", "obs=image", "network.denoiser=dit",
-                       "replay_buffer.scripted_demos=2", "network.image_width=0.125", "replay_buffer.batch_size=4", "loss.contraction_batch_size=2",
+                       "replay_buffer.scripted_demos=2", "network.image_width=0.125", "replay_buffer.batch_size=4", "contraction.batch_size=2",
                        "optim.gradient_steps=6", "logger.log_interval=3", "logger.eval_iter=6",
                        "logger.checkpoint_interval=6", "logger.eval_episodes=1", "logger.eval_envs=1",
                        "env.max_episode_steps=10", "logger.diagnostic_states=2", "network.num_steps=3",
@@ -339,7 +360,7 @@ def test_image_observations_need_an_image_dataset(tmp_path, robomimic_root):
     (["obs=pixels"], "obs must be 'lowdim' or 'image', got 'pixels'"),
     (["env.name=stack"], "env.name must be one of \\['can', 'lift', 'square', 'transport'\\] or null"),
     (["network.denoiser=transformer", "logger.eval_episodes=0"], "unknown denoiser 'transformer'"),
-    (["loss.contraction_type=spectral", "logger.eval_episodes=0"], "unknown contraction_type 'spectral'; expected"),
+    (["contraction.type=spectral", "logger.eval_episodes=0"], "unknown contraction type 'spectral'; expected"),
 ])
 def test_bad_settings_are_clear_errors(tmp_path, robomimic_root, overrides, match):
     with pytest.raises(ValueError, match=match):
@@ -349,7 +370,7 @@ def test_bad_settings_are_clear_errors(tmp_path, robomimic_root, overrides, matc
 @pytest.mark.slow
 def test_resume_with_other_settings_names_them(smoke_run, robomimic_root):
     run_dir = smoke_run[0]
-    with pytest.raises(ValueError, match=r"other settings \(loss.contraction_coef: 0.01 -> 0.1\)"):
+    with pytest.raises(ValueError, match=r"other settings \(contraction.coef: 0.01 -> 0.1\)"):
         run_in_process([f"hydra.run.dir={run_dir}", "optim.gradient_steps=40", "logger.log_interval=10",
                         "logger.eval_iter=20", "logger.checkpoint_interval=20", "resume=true",
-                        "loss.contraction_coef=0.1"], run_dir, robomimic_root)
+                        "contraction.coef=0.1"], run_dir, robomimic_root)

@@ -22,6 +22,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import BCLoss, IQLLoss, SoftUpdate, ValueEstimators
 
 from torchrl_cdp import EDPLoss, QSelectionActor
+from torchrl_cdp.contraction import ContractionConfig
 from torchrl_cdp.checkpoint import load_checkpoint
 from torchrl_cdp.modules import make_qvalue_network
 from torchrl_cdp.modules import offline_baselines
@@ -34,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "offline_rl" / "edp_cdp.py"
 SOTA = ROOT / "sota-check"
 ALGOS = ("bc", "iql", "dql", "edp", "idql", "cdp")
+DIFFUSION = ("dql", "edp", "idql", "cdp")  # the rows with a diffusion sampler
 TINY = [
     "replay_buffer.pointmaze_steps=2000", "replay_buffer.pointmaze_reference_episodes=2", "replay_buffer.batch_size=32",
     "network.hidden_dim=16", "network.critic_hidden_dim=16", "network.num_candidates=4", "bc.hidden_dim=16",
@@ -65,6 +67,11 @@ def composed(overrides, run_dir=None):
             HydraConfig.instance().set_config(cfg)
             del cfg["hydra"]
     return cfg
+
+
+def spec_of(cfg):
+    """The example's row for a composed config (and the contraction term it is checked against)."""
+    return example.algo_spec(cfg, ContractionConfig.from_dict(cfg.contraction))
 
 
 def run_in_process(overrides, run_dir):
@@ -107,15 +114,20 @@ def _transitions(n=256, obs_dim=3, seed=0):
 def test_algo_switch_builds_each_rows_loss_and_policy(algo):
     cfg = composed([f"algo={algo}"])
     assert cfg.algo.name == algo
-    agent = example.BUILDERS[algo](cfg, 4, 2, _spec(), torch.device("cpu"))
+    spec = spec_of(cfg)
+    assert (spec.name, spec.family, spec.diffusion, spec.uses_contraction) == (algo, "offline", algo in DIFFUSION,
+                                                                              algo == "cdp")
+    contraction = ContractionConfig.from_dict(cfg.contraction)
+    agent = example.BUILDERS[spec.loss](cfg, contraction, 4, 2, _spec(), torch.device("cpu"))
+    assert getattr(agent.loss, "contraction", contraction) == contraction  # the one config, passed down
     expected_loss = {"bc": BCLoss, "iql": IQLLoss, "dql": EDPLoss, "edp": EDPLoss, "idql": IDQLLoss, "cdp": EDPLoss}
     assert type(agent.loss) is expected_loss[algo]
     expected_policy = {"bc": torch.nn.Module, "iql": torch.nn.Module, "dql": QSelectionActor, "edp": QSelectionActor,
                        "idql": IDQLSelectionActor, "cdp": QSelectionActor}
     assert isinstance(agent.policy, expected_policy[algo])
-    assert (agent.diffusion_actor is not None) == (algo in example.DIFFUSION_ALGOS)
+    assert (agent.diffusion_actor is not None) == (algo in DIFFUSION)
     assert (agent.exploration_type is ExplorationType.DETERMINISTIC) == (algo in ("bc", "iql"))
-    assert (float(cfg.loss.contraction_coef) > 0) == (algo == "cdp")
+    assert (float(cfg.contraction.coef) > 0) == (algo == "cdp")
     if algo == "dql":  # Diffusion-QL: the Q term on the chain, 5 DDPM steps, epsilon prediction, "vp" schedule
         assert agent.loss.action_approximation is False
         actor = agent.diffusion_actor
@@ -137,20 +149,54 @@ def test_algo_switch_builds_each_rows_loss_and_policy(algo):
         "bc": [True], "iql": [True, False, False], "idql": [True, False, False]}.get(algo, [True, True])
 
 
-def test_run_label_tells_edp_from_cdp_by_the_coefficient_and_rejects_bad_rows():
-    assert example.run_label(composed([])) == "cdp"
-    assert example.run_label(composed(["loss.contraction_coef=0"])) == "edp"  # how runs before the switch made EDP
-    assert example.run_label(composed(["algo=edp", "loss.contraction_coef=0.1"])) == "cdp"
-    assert example.run_label(composed(["algo=dql", "loss.contraction_coef=0.1"])) == "dql"  # CDP on top of DQL
+def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
+    assert spec_of(composed([])).name == "cdp"
+    assert spec_of(composed(["algo=edp", "contraction.coef=0.1"])).name == "edp"
+    assert spec_of(composed(["algo=dql", "contraction.coef=0.1"])).name == "dql"  # CDP on top of DQL
+    # the CDP row without its term trains EDP under the CDP name: said, not renamed
+    with pytest.warns(UserWarning, match="algo=cdp with contraction.coef=0 trains edp but records the run as cdp"):
+        assert spec_of(composed(["contraction.coef=0"])).name == "cdp"
     with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql', 'dql', 'edp', 'idql', 'cdp'\]"):
-        example.run_label(composed(["algo.name=td3"]))
+        spec_of(composed(["algo.name=td3"]))
+    with pytest.raises(ValueError, match=r"algo.loss='td3' has no builder in this script; expected one of \['bc', "
+                                         r"'edp', 'idql', 'iql'\]"):
+        spec_of(composed(["algo.loss=td3"]))
+    with pytest.raises(ValueError, match="algo.actor must be one of"):
+        spec_of(composed(["algo.actor=flow"]))
+
+
+PRESETS = {"default": "step_map", "none": "step_map", "frobenius": "frobenius", "eigen": "eigen",
+           "frobenius_x0": "frobenius_x0", "rayleigh_x0": "rayleigh_x0"}
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_contraction_presets_are_contraction_configs_with_the_offline_time_fraction(preset):
+    cfg = composed([f"contraction={preset}"])
+    contraction = ContractionConfig.from_dict(cfg.contraction)  # every key a field, nothing else
+    assert contraction.type == PRESETS[preset] and contraction.time_fraction == 0.1  # the authors' offline setting
+    assert contraction.coef == (0.0 if preset == "none" else 0.1)  # the form is the preset's, gamma the algo's
+    assert (contraction.threshold, contraction.batch_size, contraction.estimator) == (0.1, None, "auto")
+    assert ContractionConfig.from_dict(composed([f"contraction={preset}", "algo=edp"]).contraction).coef == 0.0
+
+
+def test_every_contraction_field_is_an_override_and_bad_values_are_clear_errors(tmp_path):
+    cfg = composed(["contraction.estimator=matrix_free", "contraction.num_probes=2", "contraction.coef=1.0",
+                    "contraction.batch_size=16", "contraction.type=frobenius_x0"])
+    assert ContractionConfig.from_dict(cfg.contraction) == ContractionConfig(
+        coef=1.0, type="frobenius_x0", threshold=0.1, num_power_iterations=3, time_fraction=0.1, batch_size=16,
+        estimator="matrix_free", num_probes=2)
+    with pytest.raises(ValueError, match="unknown contraction type 'spectral'"):
+        run_in_process(["contraction.type=spectral"], tmp_path / "run")
+    with pytest.raises(ValueError, match=r"time_fraction must be in \(0, 1\], got 0.0"):
+        run_in_process(["contraction.time_fraction=0"], tmp_path / "run")
+    assert not (tmp_path / "run" / "checkpoints").exists()  # refused before any work
 
 
 @pytest.mark.parametrize("algo", ["bc", "iql"])
 def test_contraction_on_a_policy_without_sampler_is_a_clear_error(algo, tmp_path):
-    with pytest.raises(ValueError, match=f"algo={algo} has no diffusion sampler to contract: loss.contraction_coef "
+    with pytest.raises(ValueError, match=f"algo={algo} has no diffusion sampler to contract: contraction.coef "
                                          "must be 0, got 0.1"):
-        run_in_process([f"algo={algo}", "loss.contraction_coef=0.1"], tmp_path / "run")
+        run_in_process([f"algo={algo}", "contraction.coef=0.1"], tmp_path / "run")
     assert not (tmp_path / "run" / "checkpoints").exists()  # refused before any work
 
 
@@ -170,7 +216,7 @@ def test_every_row_trains_and_is_evaluated_in_the_simulator(algo, tmp_path, loca
     required = smoke.run_required_metrics(config)
     scalars = read_scalars(run_dir)
     assert check_scalars(scalars, required + ["eval/normalized_score"], final_step=20) == []
-    assert ("eval/sampler_sensitivity" in scalars) == (algo in example.DIFFUSION_ALGOS)
+    assert ("eval/sampler_sensitivity" in scalars) == (algo in DIFFUSION)
     assert ("train/lambda_max" in scalars) == (algo == "cdp")
 
 
@@ -256,7 +302,7 @@ def test_offline_baselines_docstrings_and_bad_arguments():
 def _dql_loss(num_steps, eta=1.0, action_approximation=False):
     cfg = composed(["algo=dql", f"network.num_steps={num_steps}"])
     torch.manual_seed(0)
-    agent = example.build_edp(cfg, 3, 2, _spec(), torch.device("cpu"))
+    agent = example.build_edp(cfg, ContractionConfig.from_dict(cfg.contraction), 3, 2, _spec(), torch.device("cpu"))
     agent.loss.eta = eta
     agent.loss.action_approximation = action_approximation
     return agent.loss
@@ -326,9 +372,9 @@ def test_sota_check_algos_knob_runs_every_row_with_its_domain_settings(task, dom
     base = f"/tmp/out/{task}"
     assert list(commands) == [f"{base}/{a}" for a in ("bc", "iql", "dql", "edp", "idql", "cdp")]  # ALGOS's order
     edp, cdp = commands[f"{base}/edp"], commands[f"{base}/cdp"]
-    assert float(cdp["loss.contraction_coef"]) > 0 and "loss.contraction_coef" not in edp  # algo/edp.yaml: 0
+    assert float(cdp["contraction.coef"]) > 0 and "contraction.coef" not in edp  # algo/edp.yaml: 0
     assert {k: v for k, v in edp.items() if k not in ("hydra.sweep.dir", "algo")} == {
-        k: v for k, v in cdp.items() if k not in ("hydra.sweep.dir", "algo", "loss.contraction_coef")}
+        k: v for k, v in cdp.items() if k not in ("hydra.sweep.dir", "algo", "contraction.coef")}
     expectile, temperature = {"antmaze": ("0.9", "10.0"), "kitchen": ("0.7", "0.5"), "mujoco": ("0.7", "3.0")}[domain]
     iql = commands[f"{base}/iql"]
     assert (iql["iql.expectile"], iql["iql.temperature"]) == (expectile, temperature)
@@ -338,7 +384,7 @@ def test_sota_check_algos_knob_runs_every_row_with_its_domain_settings(task, dom
     assert (dql.get("loss.max_q_backup") == "true") == (domain == "antmaze")
     for folder, args in commands.items():
         assert args["seed"] == "0,1,2" and args["optim.gradient_steps"] == "200000" and args["resume"] == "true"
-        assert folder.endswith("/" + args["algo"]) and ("loss.contraction_coef" in args) == (args["algo"] == "cdp")
+        assert folder.endswith("/" + args["algo"]) and ("contraction.coef" in args) == (args["algo"] == "cdp")
         # every override names a key of the example's config: compose it (a sweep's first value)
         overrides = [f"{k}={v.split(',')[0]}" for k, v in args.items() if not k.startswith("hydra")]
         with initialize_config_dir(str(SCRIPT.parent), version_base="1.3"):
@@ -350,7 +396,7 @@ def test_sota_check_default_pair_and_unknown_algo():
     proc = _dry_run("kitchen_mixed", "")  # unset: EDP and CDP
     assert proc.returncode == 0, proc.stderr
     assert list(_commands(proc.stdout)) == ["/tmp/out/kitchen_mixed/edp", "/tmp/out/kitchen_mixed/cdp"]
-    assert _commands(proc.stdout)["/tmp/out/kitchen_mixed/cdp"]["loss.contraction_coef"] == "100.0"  # Table 6
+    assert _commands(proc.stdout)["/tmp/out/kitchen_mixed/cdp"]["contraction.coef"] == "100.0"  # Table 6
     proc = _dry_run("kitchen_mixed", "cdp,td3")
     assert proc.returncode != 0 and proc.stdout == ""
     assert "unknown algo td3 in ALGOS=cdp,td3 (expected a comma list of bc, iql, dql, edp, idql, cdp)" in proc.stderr
