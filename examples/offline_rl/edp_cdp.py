@@ -41,7 +41,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import CudaGraphModule
 from torch.optim.lr_scheduler import LambdaLR
 from torchrl.envs.utils import ExplorationType
-from torchrl.objectives import BCLoss, IQLLoss, SoftUpdate, ValueEstimators, group_optimizers
+from torchrl.objectives import BCLoss, IQLLoss, ValueEstimators, group_optimizers
 from tqdm.auto import tqdm
 
 from torchrl_cdp import ContractiveDiffusionActor, EDPLoss, QSelectionActor, make_qvalue_network
@@ -62,6 +62,7 @@ from torchrl_cdp.diffusion import make_schedule
 from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores
 from torchrl_cdp.modules.idql import IDQLSelectionActor, make_value_network
 from torchrl_cdp.modules.offline_baselines import make_bc_actor, make_iql_actor
+from torchrl_cdp.objectives import SoftUpdate
 from torchrl_cdp.objectives.idql import IDQLLoss
 from torchrl_cdp import runs
 
@@ -179,7 +180,8 @@ def build_edp(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_s
                    max_q_backup=cfg.loss.max_q_backup, contraction=contraction)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     policy = QSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.network.num_candidates,
-                                       temperature=cfg.network.weight_temperature)
+                                       temperature=cfg.network.weight_temperature,
+                                       selection_start=cfg.network.get("selection_start", 0))
     return Agent(loss, ("loss_actor", "loss_qvalue"),
                  [(loss.actor_network_params, cfg.optim.actor_lr, True),
                   (loss.qvalue_network_params, cfg.optim.critic_lr, True)],
@@ -391,6 +393,8 @@ def main(cfg: DictConfig) -> float | None:
             progress.set_postfix(postfix)
             log_sums.reset()
         if runs.due(step, cfg.logger.eval_iter, total_steps):
+            if hasattr(agent.policy, "training_step"):  # Q-selection only once the critic has trained (selection_start)
+                agent.policy.training_step = step
             metrics = evaluate(agent, eval_env, cfg, step, ref, diagnostic_obs)
             history.log(step, metrics)
             postfix["score"] = f"{metrics.get('eval/normalized_score', metrics['eval/return']):.1f}"
