@@ -43,6 +43,8 @@ ESTIMATORS_OF = {
     "frobenius_x0": ("exact", "matrix_free"),
     "rayleigh_x0": ("power_iteration",),
     "step_map": ("exact", "matrix_free"),
+    "step_norm": ("exact", "matrix_free"),
+    "chain": ("exact", "matrix_free"),
 }
 TARGETS = {"contraction_ratio": 1.25, "sweep_ratio_112_7": 1.5, "sample_1_ms": 2.0, "sample_10x100_ms": 40.0}
 #: the authors' code measured on this CPU (given with the task; see benchmarks/README.md)
@@ -102,12 +104,12 @@ def _shape(dim) -> tuple[int, ...]:
     return (dim,) if isinstance(dim, int) else tuple(dim)
 
 
-def train_step_fn(obs_dim, action_dim, batch_size, denoiser_type, seed=0, **loss_kwargs) -> Callable[[], None]:
+def train_step_fn(obs_dim, action_dim, batch_size, denoiser_type, seed=0, contraction=None) -> Callable[[], None]:
     """One DBC training step (loss forward, backward, Adam) on a fixed random batch."""
     torch.manual_seed(seed)
     actor = ContractiveDiffusionActor(action_dim=action_dim, obs_dim=obs_dim, denoiser_type=denoiser_type,
                                       action_low=-1.0, action_high=1.0)
-    loss_fn = DBCLoss(actor, **loss_kwargs)
+    loss_fn = DBCLoss(actor, contraction=contraction)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=3e-4)
     batch = TensorDict({
         "observation": torch.randn(batch_size, *_shape(obs_dim)),
@@ -124,10 +126,9 @@ def train_step_fn(obs_dim, action_dim, batch_size, denoiser_type, seed=0, **loss
     return step
 
 
-def contraction_kwargs(contraction_type: str, estimator: str, batch_size=None) -> dict:
+def contraction_kwargs(contraction_type: str, estimator: str, batch_size=None, **fields) -> dict:
     est = "auto" if estimator == "power_iteration" else estimator
-    return dict(contraction_coef=1.0, contraction_type=contraction_type, contraction_estimator=est,
-                contraction_batch_size=batch_size)
+    return {"contraction": dict(coef=1.0, type=contraction_type, estimator=est, batch_size=batch_size, **fields)}
 
 
 # --- sections -------------------------------------------------------------------------------------
@@ -148,9 +149,9 @@ def bench_train(args) -> list[dict]:
                                    contraction_batch_size=cbs)))
         # cost levers that change the estimate (not the defaults): fewer power iterations, both levers together
         for cbs, k in ((None, 1), (16, 1)):
-            kw = contraction_kwargs(DEFAULT_CONTRACTION_TYPE, "matrix_free", cbs)
+            kw = contraction_kwargs(DEFAULT_CONTRACTION_TYPE, "matrix_free", cbs, num_power_iterations=k)
             cases.append(Case(f"{DEFAULT_CONTRACTION_TYPE} / matrix_free, num_power_iterations={k}, "
-                              f"contraction_batch_size={cbs}", train_step_fn(**size, **kw, num_power_iterations=k),
+                              f"contraction_batch_size={cbs}", train_step_fn(**size, **kw),
                               dict(contraction_type=DEFAULT_CONTRACTION_TYPE, estimator="matrix_free",
                                    contraction_batch_size=cbs, num_power_iterations=k)))
         run_interleaved(cases, warmup=args.warmup, repeats=args.repeats, max_case_s=args.max_case_s,

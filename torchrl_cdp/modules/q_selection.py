@@ -2,7 +2,7 @@
 
 :func:`make_qvalue_network` builds CleanDiffuser's / Diffusion-QL's critic (an MLP with LayerNorm and
 Mish) as a :class:`~torchrl.modules.ValueOperator`. :class:`QSelectionActor` is EDP's evaluation
-policy (METHOD.md section 5): ``N`` candidates per state from a
+policy (docs/method.md, 'Baseline settings'): ``N`` candidates per state from a
 :class:`~torchrl_cdp.ContractiveDiffusionActor`, scored by the minimum over the Q ensemble, one drawn
 with probabilities ``softmax(temperature * min Q)`` (or the best one).
 
@@ -68,6 +68,48 @@ class QValueMLP(nn.Module):
         obs = observation.expand(*action.shape[:-1], self.obs_dim)
         return self.mlp(torch.cat([obs, action], -1))
 
+    def forward_ensemble(self, params: TensorDictBase, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``[E, *batch, 1]``: every member of an ensemble of this network at the same inputs.
+
+        ``params`` holds this module's parameters with a leading ensemble dimension ``E`` (keys
+        ``("mlp", "0", "weight")``, ...; the ``"module"`` entry of a loss's ``qvalue_network_params``).
+        Equal to calling the module once per member (up to float rounding), without ``vmap`` or
+        parameter swaps: the first layer of all members is one matrix product on the shared input,
+        the others batched matrix products, LayerNorm and Mish one call each for the whole ensemble.
+        """
+        n = len(self.action_shape)
+        if tuple(action.shape[action.ndim - n:]) != self.action_shape:
+            raise ValueError(f"action must end with shape {self.action_shape}, got {tuple(action.shape)}")
+        if observation.shape[-1:] != (self.obs_dim,):
+            raise ValueError(f"observation must end with shape ({self.obs_dim},), got {tuple(observation.shape)}")
+        batch = action.shape[: action.ndim - n]
+        action = action.reshape(-1, self.action_numel)
+        obs = observation.expand(*batch, self.obs_dim).reshape(-1, self.obs_dim)
+        h = torch.cat([obs, action], -1)  # [N, in], shared by every member
+        members = None
+        for i, layer in enumerate(self.mlp):
+            if isinstance(layer, nn.Linear):
+                weight, bias = params["mlp", str(i), "weight"], params["mlp", str(i), "bias"]
+                if members is None:  # all members' first layers in one product: [N, E * out]
+                    members, out = weight.shape[0], weight.shape[1]
+                    h = torch.addmm(bias.reshape(-1), h, weight.reshape(members * out, -1).t())
+                    h = h.reshape(-1, members, out).transpose(0, 1)  # [E, N, out]
+                else:
+                    h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+            elif isinstance(layer, nn.LayerNorm):
+                h = nn.functional.layer_norm(h, layer.normalized_shape, eps=layer.eps)
+                weight = params["mlp", str(i), "weight"].unsqueeze(1) if layer.weight is not None else None
+                bias = params["mlp", str(i), "bias"].unsqueeze(1) if layer.bias is not None else None
+                if weight is not None and bias is not None:
+                    h = torch.addcmul(bias, h, weight)
+                elif weight is not None:
+                    h = h * weight
+                elif bias is not None:
+                    h = h + bias
+            else:
+                h = layer(h)
+        return h.reshape(members, *batch, h.shape[-1])
+
 
 def make_qvalue_network(obs_dim: int, action_dim: int | Sequence[int], hidden_dim: int = 256, num_layers: int = 3, *,
                         in_keys: Sequence[NestedKey] = ("observation", "action"),
@@ -97,16 +139,35 @@ class QSelectionActor(TensorDictModuleBase):
             ``loss.target_qvalue_network_params``); ``None`` uses ``qvalue_network`` as it is.
         actor_params: parameters loaded into ``actor`` while sampling (e.g. the EMA/target copy);
             ``None`` uses the actor's own.
+        selection_start: training steps the critic needs before it is trusted to choose. While
+            :attr:`training_step` is below it the policy returns one plain sample of the actor
+            (no candidates, no critic call): a young critic picks out-of-distribution actions
+            (docs/recipe.md, 'Candidate selection'). 0 (default): always select.
+        selection_warmup: over this many steps after ``selection_start`` the softmax temperature
+            grows linearly from 0 (a uniform pick among the candidates, i.e. a plain sample) to
+            ``temperature``; 0: the full temperature at once. Ignored with ``temperature=None``.
+
+    The trainer tells the policy how far the critic has trained by setting :attr:`training_step`
+    (``None``, the default, counts as fully trained); :meth:`current_temperature` and
+    :meth:`selects` give the schedule at that step.
 
     Use :meth:`from_loss` to build it from an :class:`~torchrl_cdp.EDPLoss`; the parameters are
     shared, not copied, so the policy follows training.
     """
 
     def __init__(self, actor, qvalue_network, *, num_candidates: int = 50, temperature: float | None = None,
-                 qvalue_params: TensorDictBase | None = None, actor_params: TensorDictBase | None = None):
+                 qvalue_params: TensorDictBase | None = None, actor_params: TensorDictBase | None = None,
+                 selection_start: int = 0, selection_warmup: int = 0):
         super().__init__()
         if int(num_candidates) < 1:
             raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+        for name, value in (("selection_start", selection_start), ("selection_warmup", selection_warmup)):
+            if isinstance(value, bool) or int(value) != value or value < 0:
+                raise ValueError(f"{name} must be an int >= 0 (training steps), got {value!r}")
+        self.selection_start = int(selection_start)
+        self.selection_warmup = int(selection_warmup)
+        #: gradient steps the critic has had; set by the trainer (None: trained, select as configured)
+        self.training_step: int | None = None
         if temperature is not None and not temperature >= 0:
             raise ValueError(f"temperature must be >= 0 or None, got {temperature}")
         self.actor = actor
@@ -133,6 +194,23 @@ class QSelectionActor(TensorDictModuleBase):
                    actor_params=getattr(loss, f"{prefix}actor_network_params"),
                    qvalue_params=getattr(loss, f"{prefix}qvalue_network_params"), **kwargs)
 
+    def selects(self) -> bool:
+        """Whether the critic chooses among candidates at :attr:`training_step`."""
+        return self.training_step is None or self.training_step >= self.selection_start
+
+    def current_temperature(self) -> float | None:
+        """The softmax temperature at :attr:`training_step` (``None``: argmax): 0 before ``selection_start``,
+        then a linear ramp over ``selection_warmup`` steps to ``temperature``."""
+        if self.temperature is None:
+            return None
+        if self.training_step is None:
+            return self.temperature
+        if self.training_step < self.selection_start:
+            return 0.0
+        if self.selection_warmup == 0:
+            return self.temperature
+        return self.temperature * min(1.0, (self.training_step - self.selection_start) / self.selection_warmup)
+
     def scores(self, tensordict: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
         """``min_i Q_i(s, a_k)`` of candidates ``[*S, N, *action_shape]``: ``[*S, N]``."""
         n_act = len(self.actor.action_shape)
@@ -144,8 +222,14 @@ class QSelectionActor(TensorDictModuleBase):
             inputs[key] = value.expand(*batch, *value.shape[len(batch):])
         td = TensorDict(inputs, batch_size=batch)
         td.set(self.action_key, candidates)
+        module = getattr(self.qvalue_network, "module", None)
         if self.qvalue_params is None:
             values = self.qvalue_network(td).get(self.value_key).unsqueeze(0)
+        elif (isinstance(module, QValueMLP) and len(self.qvalue_network.in_keys) == 2
+              and self.qvalue_network.in_keys[1] == self.action_key):
+            # every member at once, without parameter swaps (equal up to float rounding)
+            values = module.forward_ensemble(self.qvalue_params.get("module"),
+                                             td.get(self.qvalue_network.in_keys[0]), candidates)
         else:
             members = []
             for params in self.qvalue_params.unbind(0):
@@ -165,13 +249,18 @@ class QSelectionActor(TensorDictModuleBase):
         mode = exploration_type()
         observation = tensordict.get(self.actor.in_keys[0])
         params = self.actor_params.to_module(self.actor) if self.actor_params is not None else contextlib.nullcontext()
+        if not self.selects():  # a young critic: the actor's own sample, under the caller's exploration type
+            with params:
+                tensordict.set(self.action_key, self.actor.sample(observation))
+            return tensordict
         with params, set_exploration_type(ExplorationType.RANDOM):
             candidates = self.actor.sample(observation, num_samples=self.num_candidates)
         q = self.scores(tensordict, candidates)  # [*S, N]
-        if self.temperature is None or mode not in (None, ExplorationType.RANDOM):
+        temperature = self.current_temperature()
+        if temperature is None or mode not in (None, ExplorationType.RANDOM):
             index = q.argmax(-1)
         else:
-            index = torch.distributions.Categorical(logits=self.temperature * q).sample()
+            index = torch.distributions.Categorical(logits=temperature * q).sample()
         n_act = len(self.actor.action_shape)
         gather = index.reshape(*index.shape, 1, *([1] * n_act)).expand(*index.shape, 1, *self.actor.action_shape)
         action = candidates.gather(index.ndim, gather).squeeze(index.ndim)

@@ -1,6 +1,6 @@
 """``EDPLoss``: Efficient Diffusion Policy (Kang et al. 2023) and Diffusion-QL with the CDP contraction term.
 
-The TD3-style actor-critic of CleanDiffuser's EDP pipelines (METHOD.md section 5): twin Q networks
+The TD3-style actor-critic of CleanDiffuser's EDP pipelines (docs/method.md, 'Baseline settings'): twin Q networks
 trained on ``r + gamma * min_i Q_i'(s', a')`` with ``a'`` drawn by the target actor, and an actor
 trained on ``L_diffusion + eta * q + L_c``, with the Q-term on a one-step approximation of the
 clean action (EDP) or on a full sampling chain (Diffusion-QL).
@@ -24,8 +24,9 @@ from torchrl.objectives.utils import (
 )
 from torchrl.objectives.value import ValueEstimatorBase
 
-from ..contraction.losses import DEFAULT_CONTRACTION_TYPE
-from .common import ContractionSettings, _check_finite, contraction_term, diffusion_loss
+from ..contraction.config import ContractionConfig
+from ..diffusion.training_times import diffusion_options
+from .common import _check_finite, contraction_loss, diffusion_loss
 
 __all__ = ["EDPLoss"]
 
@@ -40,7 +41,7 @@ def _clip(action: torch.Tensor, low: torch.Tensor | None, high: torch.Tensor | N
 
 
 def edp_q_term(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
-    """Per-sample ``-Q1(s, a0) / mean|Q2(s, a0)|.detach()``; its mean is EDP's Q-loss (METHOD.md section 5)."""
+    """Per-sample ``-Q1(s, a0) / mean|Q2(s, a0)|.detach()``; its mean is EDP's Q-loss (docs/method.md, 'Baseline settings')."""
     return -q1 / q2.abs().mean().detach()
 
 
@@ -50,12 +51,12 @@ class EDPLoss(LossModule):
 
     Actor (:meth:`actor_loss`), per sample, Q networks frozen::
 
-        L_actor = L_diffusion + eta * (-Q1(s, a0) / mean|Q2(s, a0)|.detach()) + contraction_coef * L_c
+        L_actor = L_diffusion + eta * (-Q1(s, a0) / mean|Q2(s, a0)|.detach()) + gamma * L_c
 
     With ``action_approximation=True`` (EDP), ``a0 = clip(actor.denoise(a_t, t, s))`` with ``a_t`` a
     freshly noised dataset action (one network call, no chain), and ``L_c`` is taken on those same
-    ``(a, noise, t)`` with ``t`` mapped into the late ``contraction_time_fraction`` of diffusion time (the
-    authors penalise ``t < 10%`` on these q-branch inputs). With ``False`` (Diffusion-QL), ``a0`` comes
+    ``(a, noise, t)`` with ``t`` in the late ``contraction.time_fraction`` of diffusion time (the
+    authors penalise ``t < 10%`` on these q-branch inputs: pass ``time_fraction=0.1``). With ``False`` (Diffusion-QL), ``a0`` comes
     from the actor's full sampling chain under ``ExplorationType.RANDOM``, with the gradient through
     every solver step, and ``L_c`` is taken on the diffusion-loss inputs.
 
@@ -76,17 +77,15 @@ class EDPLoss(LossModule):
 
     Keyword Args:
         num_qvalue_nets: ensemble size (2 = twin Q). With 1, ``Q2`` in the actor term is ``Q1``.
-        eta: weight of the Q-term (METHOD.md section 5: MuJoCo 1, AntMaze 2-4.5, Kitchen 0.005).
+        eta: weight of the Q-term (docs/method.md, 'Baseline settings': MuJoCo 1, AntMaze 2-4.5, Kitchen 0.005).
         action_approximation: ``True`` for EDP's one-step ``a0``, ``False`` for Diffusion-QL's chain.
-        contraction_coef: ``gamma`` (0 = plain EDP; no Jacobian is computed).
-        contraction_threshold: ``beta``.
-        contraction_type: one of :data:`torchrl_cdp.contraction.CONTRACTION_TYPES`.
-        num_power_iterations: power-iteration count of the eigen variants.
-        contraction_time_fraction: penalise the late fraction of diffusion time (default 0.1, the
-            authors' offline-RL setting; :class:`~torchrl_cdp.DBCLoss` defaults to 1).
-        contraction_batch_size: penalise only this many samples of each batch (``None`` = all).
-        contraction_estimator: ``"auto"``, ``"exact"`` or ``"matrix_free"``.
-        num_probes: probes of the matrix-free Frobenius estimators.
+        contraction: the contraction term, a :class:`~torchrl_cdp.contraction.ContractionConfig` or a
+            mapping of its fields (``None``, the default, or ``coef = 0``: plain EDP, no Jacobian computed).
+            The authors' offline-RL setting penalises the late 10% of diffusion time
+            (``time_fraction=0.1``; the examples' offline presets set it).
+        time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
+            ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
+        loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         max_q_backup: take the maximum over ``num_target_actions`` next actions (AntMaze).
         num_target_actions: ``a'`` drawn per next state; default 10 with ``max_q_backup``, else 1.
         loss_function: critic distance, ``"l2"`` (default, EDP's MSE), ``"l1"`` or ``"smooth_l1"``.
@@ -124,7 +123,8 @@ class EDPLoss(LossModule):
         >>> from torchrl_cdp.modules import make_qvalue_network
         >>> from torchrl_cdp.objectives import EDPLoss
         >>> actor = ContractiveDiffusionActor(2, 3, num_steps=3, action_low=-1.0, action_high=1.0)
-        >>> loss_fn = EDPLoss(actor, make_qvalue_network(3, 2, hidden_dim=32), contraction_coef=0.1)
+        >>> loss_fn = EDPLoss(actor, make_qvalue_network(3, 2, hidden_dim=32),
+        ...                   contraction={"coef": 0.1, "time_fraction": 0.1})
         >>> updater = SoftUpdate(loss_fn, tau=0.005)
         >>> n = 8
         >>> batch = TensorDict({
@@ -180,14 +180,12 @@ class EDPLoss(LossModule):
     target_qvalue_network_params: TensorDictParams
 
     def __init__(self, actor_network, qvalue_network, *, num_qvalue_nets: int = 2, eta: float = 1.0,
-                 action_approximation: bool = True, contraction_coef: float = 0.0,
-                 contraction_threshold: float = 0.1, contraction_type: str = DEFAULT_CONTRACTION_TYPE,
-                 num_power_iterations: int = 3, contraction_time_fraction: float = 0.1,
-                 contraction_batch_size: int | None = None, contraction_estimator: str = "auto",
-                 num_probes: int = 1, max_q_backup: bool = False, num_target_actions: int | None = None,
+                 action_approximation: bool = True, contraction: ContractionConfig | dict | None = None,
+                 max_q_backup: bool = False, num_target_actions: int | None = None,
                  loss_function: str = "l2", priority_key: str | None = None, separate_losses: bool = False,
                  reduction: str = "mean", deactivate_vmap: bool = False,
-                 use_prioritized_weights: str | bool = "auto"):
+                 use_prioritized_weights: str | bool = "auto", time_distribution: str = "uniform",
+                 loss_weighting: str = "none"):
         self._in_keys = None
         super().__init__()
         for attr in ("sample", "x0_from_condition", "action_shape", "schedule"):
@@ -210,12 +208,8 @@ class EDPLoss(LossModule):
         if q_action_dim is not None and q_action_dim != actor_network.action_numel:
             raise ValueError(f"qvalue_network takes actions of size {q_action_dim} but the actor's actions have "
                              f"shape {actor_network.action_shape} (size {actor_network.action_numel})")
-        self.contraction = ContractionSettings(
-            coef=float(contraction_coef), threshold=float(contraction_threshold), contraction_type=contraction_type,
-            num_power_iterations=int(num_power_iterations), time_fraction=float(contraction_time_fraction),
-            batch_size=contraction_batch_size, estimator=contraction_estimator, num_probes=int(num_probes),
-            num_solver_steps=getattr(actor_network, "num_steps", 15),
-        )
+        self.contraction = ContractionConfig.coerce(contraction)
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self._set_deprecated_ctor_keys(priority=priority_key)
         self.use_prioritized_weights = use_prioritized_weights
         self.deactivate_vmap = deactivate_vmap
@@ -332,6 +326,14 @@ class EDPLoss(LossModule):
         """``[E, *batch]`` values of every ensemble member at the observations of ``tensordict`` and ``action``."""
         n = len(self.actor_network.action_shape)
         batch = action.shape[: action.ndim - n]
+        ensemble_forward = self._ensemble_forward()
+        if ensemble_forward is not None:  # QValueMLP: all members at once, no vmap nor parameter swaps
+            obs_key = self._q_observation_keys()[0]
+            obs = tensordict.get(obs_key)
+            for _ in range(len(batch) - (obs.ndim - 1)):  # candidate actions: one observation for all
+                obs = obs.unsqueeze(-2)
+            out = ensemble_forward(params.get("module"), obs, action)
+            return out.squeeze(-1) if out.shape[-1:] == (1,) and out.ndim > len(batch) + 1 else out
         td = tensordict.select(*self._q_observation_keys(), strict=False)
         if td.batch_size != batch:  # candidate actions: repeat the observations along the extra dims
             extra = len(batch) - td.batch_dims
@@ -342,6 +344,19 @@ class EDPLoss(LossModule):
         td = td.expand(self.num_qvalue_nets, *td.batch_size)
         out = self._vmap_qvalue_network00(td, params).get(self.tensor_keys.state_action_value)
         return out.squeeze(-1) if out.shape[-1:] == (1,) and out.ndim > len(batch) + 1 else out
+
+    def _ensemble_forward(self):
+        """:meth:`QValueMLP.forward_ensemble <torchrl_cdp.modules.QValueMLP.forward_ensemble>` when the Q
+        network is a :func:`~torchrl_cdp.modules.make_qvalue_network` critic reading ``[observation,
+        action]`` (equal to the vmapped call up to float rounding, and cheaper: no vmap, no parameter
+        swaps); ``None`` otherwise, and with ``deactivate_vmap=True``. Looked up by the method (critics
+        arrive as arguments: ``objectives`` does not import ``modules``)."""
+        net = self.qvalue_network
+        module = getattr(net, "module", None)
+        if (self.deactivate_vmap or not callable(getattr(module, "forward_ensemble", None)) or len(net.in_keys) != 2
+                or net.in_keys[1] != self.tensor_keys.action or len(net.out_keys) != 1):
+            return None
+        return module.forward_ensemble
 
     def _batched(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``tensordict`` with the batch size of its dataset actions (keyword calls arrive unbatched)."""
@@ -356,7 +371,7 @@ class EDPLoss(LossModule):
     # --- losses --------------------------------------------------------------------------------
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """The actor objective ``L_diffusion + eta * q + contraction_coef * L_c`` (Q networks frozen).
+        """The actor objective ``L_diffusion + eta * q + gamma * L_c`` (Q networks frozen).
 
         Returns ``(loss_actor, metadata)`` with the detached ``loss_diffusion``, ``loss_contraction``,
         ``q_term``, ``q_mean``, ``lambda_max`` and ``contraction_violation``.
@@ -366,10 +381,9 @@ class EDPLoss(LossModule):
         weights = self._maybe_get_priority_weight(tensordict)
         action = tensordict.get(self.tensor_keys.action)
         observation = tensordict.get(self.tensor_keys.observation)
-        settings = self.contraction
         with self.actor_network_params.to_module(self.actor_network):
             actor = self.actor_network
-            loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation)
+            loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation, **self.diffusion_options)
             if self.action_approximation:
                 # EDP: a freshly noised dataset action mapped back to a0 by one network call
                 sched = actor.schedule
@@ -383,13 +397,7 @@ class EDPLoss(LossModule):
                 with set_exploration_type(ExplorationType.RANDOM):
                     a0 = actor.sample(observation)
                 contraction_inputs = (flat, noise, t)
-            if settings.coef > 0:
-                penalty, lam = contraction_term(actor, *contraction_inputs, cond, settings)
-                loss_contr = settings.coef * penalty.mean()
-                lam_mean, violation = lam.detach().mean(), penalty.detach().mean()
-            else:
-                loss_contr = torch.zeros((), device=flat.device, dtype=flat.dtype)
-                lam_mean = violation = torch.full((), float("nan"), device=flat.device)
+            loss_contr, lam_mean, violation = contraction_loss(actor, self.contraction, *contraction_inputs, cond)
         a0 = a0.reshape(*loss_diff.shape, *actor.action_shape)
         q = self._q_values(tensordict, a0, self._cached_detach_qvalue_network_params)
         q1, q2 = q[0], q[min(1, self.num_qvalue_nets - 1)]
