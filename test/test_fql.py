@@ -154,7 +154,7 @@ def test_algo_fql_config_has_fqls_settings_and_builds():
 
     with initialize_config_dir(str(EXAMPLE), version_base="1.3"):
         cfg = compose("config", overrides=["algo=fql"])
-    assert cfg.algo.name == "fql" and float(cfg.loss.contraction_coef) == 0.0
+    assert cfg.algo.name == "fql" and float(cfg.contraction.coef) == 0.0
     fql = cfg.fql
     assert (fql.flow_steps, fql.alpha, fql.num_qvalue_nets, fql.q_aggregation) == (10, 10.0, 2, "mean")
     assert fql.normalize_q_loss is False and fql.num_layers == fql.critic_num_layers == 4

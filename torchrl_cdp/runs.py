@@ -40,7 +40,7 @@ __all__ = ["ACTOR_KINDS", "CONTRACTION_ONLY", "LEGACY_CONTRACTION_KEYS", "AlgoSp
            "upgrade_saved_config", "write_summary"]
 
 #: what ``algo.actor`` may be: a diffusion sampler (which the contraction term can act on), or a policy without one
-ACTOR_KINDS = ("diffusion", "deterministic", "gaussian", "gmm")
+ACTOR_KINDS = ("diffusion", "deterministic", "gaussian", "gmm", "flow")  # flow: FQL (one-step policy of a flow)
 #: the loss outputs that have no meaning without a contraction term (the losses return NaN for them)
 CONTRACTION_ONLY = tuple(name.split("/", 1)[1] for name in CDP_METRICS)
 

@@ -5,10 +5,17 @@
 # diffusion sampler, so no contraction term. What FQL shares with the other rows already matches its paper:
 # replay_buffer.batch_size 256, loss.gamma 0.99, loss.ema_decay 0.995 (FQL's tau 0.005 for the target critics).
 # Learning rates: optim.actor_lr (flow and one-step policy) and optim.critic_lr, held constant as in FQL (FQL: 3e-4).
-algo:
+algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec)
   name: fql
-loss:
-  contraction_coef: 0.0
+  family: offline
+  title: FQL
+  order: 7                # beyond the paper's Table 1, after its six columns
+  loss: fql
+  actor: flow
+  uses_contraction: false
+  baseline: null
+contraction:
+  coef: 0.0
 fql:
   hidden_dim: 256           # flow velocity and one-step networks: num_layers x hidden_dim GELU MLPs. FQL: 4 x 512;
                             # halved for the 2-core demo (as network.hidden_dim): 512 makes a step about 2.5x slower
