@@ -156,7 +156,7 @@ def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
     # the CDP row without its term trains EDP under the CDP name: said, not renamed
     with pytest.warns(UserWarning, match="algo=cdp with contraction.coef=0 trains edp but records the run as cdp"):
         assert spec_of(composed(["contraction.coef=0"])).name == "cdp"
-    with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql', 'dql', 'edp', 'idql', 'cdp'\]"):
+    with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql', 'dql', 'edp', 'idql', 'cdp', 'fql'\]"):
         spec_of(composed(["algo.name=td3"]))
     with pytest.raises(ValueError, match=r"algo.loss='td3' has no builder in this script; expected one of \['bc', "
                                          r"'edp', 'idql', 'iql'\]"):
