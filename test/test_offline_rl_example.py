@@ -2,6 +2,7 @@
 logs, checkpoint and plot; Q-loss decrease; resume to a longer run and after SIGKILL; Hydra sweeps with the
 joblib launcher and their aggregation; the submitit launcher config; bad inputs."""
 import importlib.util
+import math
 import os
 import signal
 import subprocess
@@ -200,3 +201,22 @@ def test_compile_with_the_contraction_term_is_a_clear_error(tmp_path, minari_roo
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
     with pytest.raises(ValueError, match="compile.compile=true needs contraction.coef=0"):
         run_in_process(["compile.compile=true"], tmp_path / "run")
+
+
+def test_fql_row_trains_and_evaluates(tmp_path, minari_root):
+    """algo=fql: TorchRL 0.15's FQLLoss through the same buffers, loop, logs and evaluation (skipped on 0.14)."""
+    from torchrl_cdp.modules.offline_baselines import fql_unavailable
+
+    reason = fql_unavailable()
+    if reason:
+        pytest.skip(reason)
+    run_dir = tmp_path / "fql"
+    proc = run_script([f"hydra.run.dir={run_dir}", "algo=fql", "optim.gradient_steps=20", "logger.log_interval=10",
+                       "logger.eval_iter=20", "fql.hidden_dim=32", "fql.critic_hidden_dim=32", "fql.num_layers=2",
+                       "fql.critic_num_layers=2", *TINY], minari_root)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    scalars = read_scalars(run_dir)
+    for name in ("train/loss_flow", "train/loss_actor", "train/loss_qvalue", "eval/normalized_score"):
+        assert name in scalars, f"{name} not logged; logged {sorted(scalars)}"
+        assert all(math.isfinite(v) for _, v in scalars[name]), (name, scalars[name])
+    assert [step for step, _ in scalars["eval/normalized_score"]] == [20]

@@ -61,7 +61,7 @@ from torchrl_cdp.data import (
 from torchrl_cdp.diffusion import make_schedule
 from torchrl_cdp.envs import evaluate_policy, make_eval_env, reference_scores
 from torchrl_cdp.modules.idql import IDQLSelectionActor, make_value_network
-from torchrl_cdp.modules.offline_baselines import make_bc_actor, make_iql_actor
+from torchrl_cdp.modules.offline_baselines import make_bc_actor, make_fql_loss, make_fql_policy, make_iql_actor
 from torchrl_cdp.objectives import SoftUpdate
 from torchrl_cdp.objectives.idql import IDQLLoss
 from torchrl_cdp import runs
@@ -241,7 +241,23 @@ def build_bc(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_sp
 # builder(cfg, contraction, obs_dim, action_dim, action_spec, device) -> Agent (contraction: the one
 # ContractionConfig of the run; its coef is 0 for a row without a sampler, algo_spec sees to it). A new row is an
 # algo/<name>.yaml naming its loss here (and a builder when the loss is new)
-BUILDERS = {"bc": build_bc, "iql": build_iql, "edp": build_edp, "idql": build_idql}
+def build_fql(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_spec, device) -> Agent:
+    """fql (beyond the paper's table): TorchRL 0.15's ``FQLLoss`` (flow BC policy, one-step policy distilled
+    from it under a Q term, twin Q); evaluated with the one-step policy. Needs torchrl >= 0.15."""
+    f = cfg.fql
+    loss = make_fql_loss(obs_dim, action_dim, action_spec, hidden_dim=f.hidden_dim, num_layers=f.num_layers,
+                         critic_hidden_dim=f.critic_hidden_dim, critic_num_layers=f.critic_num_layers,
+                         num_flow_steps=f.flow_steps, alpha=f.alpha, num_qvalue_nets=f.num_qvalue_nets,
+                         q_aggregation=f.q_aggregation, normalize_q_loss=f.normalize_q_loss,
+                         gamma=cfg.loss.gamma).to(device)
+    return Agent(loss, ("loss_flow", "loss_actor", "loss_qvalue"),
+                 [(loss.flow_policy_params, cfg.optim.actor_lr, False),
+                  (loss.actor_network_params, cfg.optim.actor_lr, False),
+                  (loss.qvalue_network_params, cfg.optim.critic_lr, False)],
+                 SoftUpdate(loss, tau=1.0 - cfg.loss.ema_decay), make_fql_policy(loss), ExplorationType.DETERMINISTIC)
+
+
+BUILDERS = {"bc": build_bc, "iql": build_iql, "edp": build_edp, "idql": build_idql, "fql": build_fql}
 
 
 def algo_spec(cfg: DictConfig, contraction: ContractionConfig) -> runs.AlgoSpec:
@@ -381,7 +397,9 @@ def main(cfg: DictConfig) -> float | None:
         step += 1
         update_targets()
         scheduler.step()
-        log_sums.add(loss_td.clone(), seconds=time.perf_counter() - tic)  # a copy: CUDA graphs reuse the outputs
+        # scalars (FQLLoss also returns per-sample values: their mean); a copy, as CUDA graphs reuse the outputs
+        log_sums.add({k: v.detach().float().mean() for k, v in loss_td.items(True, True)},
+                     seconds=time.perf_counter() - tic)
         progress.update(1)
 
         if runs.due(step, cfg.logger.log_interval, total_steps):
