@@ -190,6 +190,7 @@ ALLOWED = {
                            "torchrl_cdp.modules", "torchrl_cdp.nn"},
     "torchrl_cdp.serve": {"torchrl_cdp.checkpoint", "torchrl_cdp.export"},
     "torchrl_cdp.toy": {"torchrl_cdp.contraction", "torchrl_cdp.modules", "torchrl_cdp.objectives"},
+    "torchrl_cdp.runs": {"torchrl_cdp.checkpoint", "torchrl_cdp.training", "torchrl_cdp.contraction"},
 }
 
 
