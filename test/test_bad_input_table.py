@@ -70,7 +70,7 @@ def test_test_finder(tmp_path):
 
 def test_bad_input_table_matches_tests():
     """Every non-"n/a" cell has its test, every bad-input test its cell, ✗ exactly where a case is xfail."""
-    rows = bad_input_table(TABLE.read_text())
+    rows = bad_input_table(TABLE.read_text().split("\n## Hostile input", 1)[0])  # the per-entry-point table
     tests = bad_input_tests(REPO / "test")
     serve_source = (REPO / "test" / "test_serve.py").read_text()
     backed = set()
@@ -91,3 +91,14 @@ def test_bad_input_table_matches_tests():
             assert ("✗" in cell) == test[1], (
                 f"{name}: the cell must carry ✗ exactly when the test has an xfail case; cell {cell!r}")
     assert set(tests) == backed, f"bad-input tests without a cell in docs/bad_input.md: {sorted(set(tests) - backed)}"
+
+
+def test_hostile_input_table_names_real_tests():
+    """Every test docs/bad_input.md's hostile-input section names exists in the file it names."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "bad_input.md").read_text()
+    section = text.split("## Hostile input", 1)[1]
+    refs = re.findall(r"`(test_\w+\.py)::(test_\w+)`", section)
+    assert len(refs) >= 10
+    for filename, name in refs:
+        source = (Path(__file__).resolve().parent / filename).read_text()
+        assert re.search(rf"^def {name}\(", source, re.M), f"docs/bad_input.md cites missing {filename}::{name}"
