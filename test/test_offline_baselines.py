@@ -159,10 +159,10 @@ def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
     with pytest.raises(ValueError, match=r"algo.name must be one of \['bc', 'iql', 'dql', 'edp', 'idql', 'cdp', 'fql'\]"):
         spec_of(composed(["algo.name=td3"]))
     with pytest.raises(ValueError, match=r"algo.loss='td3' has no builder in this script; expected one of \['bc', "
-                                         r"'edp', 'idql', 'iql'\]"):
+                                         r"'edp', 'fql', 'idql', 'iql'\]"):
         spec_of(composed(["algo.loss=td3"]))
     with pytest.raises(ValueError, match="algo.actor must be one of"):
-        spec_of(composed(["algo.actor=flow"]))
+        spec_of(composed(["algo.actor=transformer"]))
 
 
 PRESETS = {"default": "step_map", "none": "step_map", "frobenius": "frobenius", "eigen": "eigen",
