@@ -169,7 +169,7 @@ def test_recover_environment_and_reference_scores(pointmaze_dataset, monkeypatch
 
 @pytest.mark.xfail(
     strict=False,
-    reason="torchrl 0.14.1 MinariExperienceReplay memmap_like()s an empty copy: all-zero data",
+    reason="torchrl 0.14.1 and 0.15.0: MinariExperienceReplay memmap_like()s an empty copy: all-zero data",
 )
 def test_torchrl_minari_experience_replay_matches_reader(pointmaze_dataset, monkeypatch, tmp_path):
     from torchrl.data.datasets import MinariExperienceReplay
