@@ -82,16 +82,10 @@ def run_client(client: int, port: int, requests: int, warmup: int, rate: float, 
 
 
 def start_server(policy_path: Path, args) -> tuple[subprocess.Popen, int]:
-    command = [sys.executable, "-m", "torchrl_cdp.serve", "--policy", str(policy_path), "--host", "127.0.0.1",
-               "--port", "0", "--deterministic", "--max-batch", str(args.max_batch),
-               "--batch-window-ms", str(args.batch_window_ms), "--num-threads", str(args.threads),
-               "--log-every", "0", "--log-level", "WARNING"]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True, cwd=REPO)
-    line = process.stdout.readline()
-    if not line.startswith("torchrl_cdp.serve: listening on"):
-        process.kill()
-        raise SystemExit(f"the server did not start: {line!r}")
-    return process, int(line.rsplit(":", 1)[1])
+    from torchrl_cdp.serve.launch import launch_server
+
+    return launch_server(policy_path, "--deterministic", "--max-batch", str(args.max_batch), "--batch-window-ms",
+                         str(args.batch_window_ms), "--num-threads", str(args.threads), cwd=REPO)
 
 
 def percentiles(values) -> dict[str, float]:

@@ -19,7 +19,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -32,6 +31,7 @@ from torchrl_cdp.experts import ensure_robomimic_dataset
 from torchrl_cdp.envs.robosuite import ROBOMIMIC_TASKS, make_robomimic_env
 from torchrl_cdp.export import export_policy, load_policy
 from torchrl_cdp.serve import ActionQueue, ObservationHistory, PolicyClient
+from torchrl_cdp.serve.launch import launch_server
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -104,15 +104,8 @@ def train_policy(args) -> Path:
 # --- (2) the server, as a robot would reach it: another process, loopback ---------------------------------
 
 def start_server(policy_path: Path) -> tuple[subprocess.Popen, int]:
-    command = [sys.executable, "-m", "torchrl_cdp.serve", "--policy", str(policy_path), "--host", "127.0.0.1",
-               "--port", "0", "--num-threads", "1", "--log-every", "0", "--log-level", "WARNING"]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True, env=env)
-    line = process.stdout.readline()
-    if not line.startswith("torchrl_cdp.serve: listening on"):
-        process.kill()
-        raise SystemExit(f"the policy server did not start: {line!r}")
-    return process, int(line.rsplit(":", 1)[1])
+    return launch_server(policy_path, env=env)
 
 
 def percentiles(values) -> dict[str, float]:
