@@ -12,7 +12,7 @@ on :class:`torchrl_cdp.toy.ToyMixture` (4 modes rotating with a scalar state), t
 
 Usage::
 
-    python examples/toy_2d/toy_2d.py                     # quick: 1 seed, gamma 1, ~2 min on 2 idle cores
+    python examples/toy_2d/toy_2d.py                     # quick: 1 seed, gamma 1, every contraction type
     python examples/toy_2d/toy_2d.py --preset full       # the issue's grid: 4 gammas x 3 seeds
     python examples/toy_2d/toy_2d.py --types step_map --coefs 0.1 1 --seeds 0 1 2 --steps 3000
 """
