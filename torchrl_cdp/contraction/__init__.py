@@ -25,6 +25,7 @@ from .config import DEFAULT_CONTRACTION_TYPE, ESTIMATORS, ContractionConfig
 from .losses import (
     CONTRACTION_TYPES,
     PENALTIES,
+    SAMPLER_PENALTIES,
     STEP_MAP_TYPES,
     PenaltyInputs,
     chain_hinge,
@@ -39,7 +40,7 @@ from .losses import (
 )
 
 __all__ = [
-    "CONTRACTION_TYPES", "ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS", "PENALTIES", "PenaltyInputs",
+    "CONTRACTION_TYPES", "ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS", "PENALTIES", "SAMPLER_PENALTIES", "PenaltyInputs",
     "SOLVER_SWAP_GRID", "STEP_MAP_TYPES", "action_spread", "evaluate_solver_swap", "actor_sensitivity", "chain_hinge", "register_penalty", "spectral_norm",
     "batched_jacobian", "contraction_penalty", "eigen_hinge",
     "finite_difference_sensitivity", "hutchinson_sq_frobenius", "jacobian_x0_from_eps", "jvp_batched",

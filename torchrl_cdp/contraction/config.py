@@ -63,20 +63,21 @@ class ContractionConfig:
     num_probes: int = 1
 
     def __post_init__(self):
-        from .losses import PENALTIES  # the registry lives with the penalties
+        from .losses import PENALTIES, SAMPLER_PENALTIES  # the registry lives with the penalties
 
         set_ = object.__setattr__  # frozen: normalise the types once, here
         set_(self, "coef", _number("coef", self.coef))
         if not (self.coef >= 0 and math.isfinite(self.coef)):
             raise ValueError(f"contraction coef must be >= 0, got {self.coef} (gamma; a finite number)")
-        if self.type not in PENALTIES:
-            raise ValueError(f"unknown contraction type {self.type!r}; expected one of {sorted(PENALTIES)}")
+        if self.type not in PENALTIES and self.type not in SAMPLER_PENALTIES:
+            raise ValueError(f"unknown contraction type {self.type!r}; expected one of "
+                             f"{sorted(PENALTIES) + sorted(SAMPLER_PENALTIES)}")
         set_(self, "threshold", _number("threshold", self.threshold))
         if not (self.threshold >= 0 and math.isfinite(self.threshold)):
             raise ValueError(f"contraction threshold must be >= 0, got {self.threshold} (beta; a finite number)")
-        if self.type == "chain" and self.threshold >= 1:
-            raise ValueError(f"the chain penalty bounds the sampler by (1 - threshold)^steps and needs threshold < 1, "
-                             f"got {self.threshold}")
+        if self.type in ("chain", "end_to_end") and self.threshold >= 1:
+            raise ValueError(f"the {self.type} penalty bounds the sampler by (1 - threshold)^steps and needs "
+                             f"threshold < 1, got {self.threshold}")
         set_(self, "num_power_iterations", _number("num_power_iterations", self.num_power_iterations, int))
         if self.num_power_iterations < 1:
             raise ValueError(f"contraction num_power_iterations must be >= 1, got {self.num_power_iterations}")

@@ -18,7 +18,14 @@ name              per-sample term                                               
 ``step_norm``     ``relu(sigma_max(M) - (1 - beta))``, spectral norm of ``M``      sampler step
 ``chain``         ``relu(mean_i log sigma_max(M_i) - log(1 - beta))`` along the    whole sampler
                   sampler's own trajectory from noise (all its steps)
+``end_to_end``    ``relu(log sigma_max(d a_0 / d a_T) / M - log(1 - beta))``:      whole sampler
+                  the gain of the whole sampler from initial noise to action,
+                  bounded by chain's ``(1 - beta)^M`` (``M`` steps)
 ================  ==============================================================  ==========
+
+``end_to_end`` is not a function of one point: it runs the sampler, so it is computed by
+:func:`torchrl_cdp.objectives.common.contraction_term` (listed in :data:`SAMPLER_PENALTIES`, not in
+:data:`PENALTIES`).
 
 ``M = a I + b J_x0`` is the Jacobian of one step of the actor's own sampler
 (:meth:`ContractiveDiffusionActor.sampler_steps <torchrl_cdp.ContractiveDiffusionActor.sampler_steps>`:
@@ -66,6 +73,7 @@ from .jacobian import (
 
 __all__ = [
     "CONTRACTION_TYPES",
+    "SAMPLER_PENALTIES",
     "DEFAULT_CONTRACTION_TYPE",
     "ESTIMATORS",
     "PENALTIES",
@@ -183,6 +191,8 @@ class PenaltyInputs:
 PenaltyFn = Callable[[PenaltyInputs], "tuple[torch.Tensor, torch.Tensor]"]
 #: name -> penalty function ``fn(PenaltyInputs) -> (loss [B], lambda [B])``
 PENALTIES: dict[str, PenaltyFn] = {}
+#: penalties on the whole sampler rather than one point (computed by ``objectives.common.contraction_term``)
+SAMPLER_PENALTIES = ("end_to_end",)
 #: penalties that bound the sampler's own steps: they need the step coefficients (and ``chain`` trajectories)
 STEP_MAP_TYPES: set[str] = set()
 
@@ -192,7 +202,7 @@ def register_penalty(name: str, *, step_map: bool = False):
     step coefficients ``step_a`` / ``step_b``)."""
 
     def deco(fn: PenaltyFn) -> PenaltyFn:
-        if name in PENALTIES:
+        if name in PENALTIES or name in SAMPLER_PENALTIES:
             raise ValueError(f"a contraction penalty named {name!r} is already registered")
         PENALTIES[name] = fn
         if step_map:
@@ -332,6 +342,7 @@ def _chain(p: PenaltyInputs):
     return loss, log_norms.sum(-1).exp().detach()
 
 
+#: the point-wise penalties of :data:`PENALTIES` (what :func:`contraction_penalty` computes)
 CONTRACTION_TYPES = tuple(PENALTIES)
 
 

@@ -367,6 +367,19 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             b = torch.cat([b, b.new_ones(n)])
         return times, a, b
 
+    def sampler_map(self, cond: torch.Tensor | None, noise: torch.Tensor) -> torch.Tensor:
+        """The sampler as a differentiable map from initial latents ``noise`` ``[B, D]`` to flattened actions
+        ``[B, D]``, for encoded conditions ``cond`` ``[B, C]``: the actor's solver on its grid, then the
+        Diffusion-X steps; DDPM without its step noise (its mean map); no clamping to the action bounds. What
+        the ``end_to_end`` contraction penalty differentiates (:func:`torchrl_cdp.objectives.common.contraction_term`)."""
+        ts = self._time_grid(self.num_steps, noise.dtype, noise.device)
+        x0_fn = self.x0_fn(cond)
+        extra = {"noise": False} if self.solver == "ddpm" else {}
+        x = get_sampler(self.solver)(x0_fn, noise, ts, self.schedule, **extra)
+        if self.num_extra_steps:
+            x = diffusion_x_steps(x0_fn, x, ts[-1], self.num_extra_steps)
+        return x
+
     def sampler_states(self, cond: torch.Tensor | None, noise: torch.Tensor, *, num_steps: int | None = None,
                        solver: str | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
         """The states ``[M, B, D]`` at which each step of :meth:`sampler_steps` is taken, from the initial

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDictBase
 
 from ..contraction.config import ContractionConfig
-from ..contraction.losses import AUTO_EXACT_MAX_DIM, STEP_MAP_TYPES, contraction_penalty, penalty_times
+from ..contraction.losses import AUTO_EXACT_MAX_DIM, STEP_MAP_TYPES, chain_hinge, contraction_penalty, penalty_times
 
 __all__ = ["ContractionConfig", "diffusion_loss", "contraction_term", "contraction_loss", "behaviour_cloning_terms"]
 
@@ -93,6 +93,34 @@ def _penalty_points(actor, flat, noise, t, cond, config: ContractionConfig):
             None if cond is None else cond.unsqueeze(1))
 
 
+def _end_to_end_term(actor, flat: torch.Tensor, cond, config: ContractionConfig):
+    """``end_to_end``: the gain ``g = sigma_max(d a_0 / d a_T)`` of the whole sampler (:meth:`sampler_map`) from
+    fresh initial noise, for the first ``config.batch_size`` conditions of the batch. ``num_power_iterations``
+    rounds of power iteration on ``J^T J`` (one JVP and one VJP through the sampler each, no graph to the
+    parameters) find the top right singular vector ``v``; then ``g = |J v|`` with a graph to the parameters.
+    Per trajectory ``relu(log(g) / M - log(1 - beta))`` (``M`` sampler steps), chain's bound ``(1 - beta)^M``
+    on the gain itself rather than on the product of the step norms (an upper bound of it). ``time_fraction``
+    does not apply: the whole sampler is the map. Returns ``(loss [b], g [b])``."""
+    from ..contraction.jacobian import _vjp_and_jvp
+
+    n = flat.shape[0] if config.batch_size is None else min(config.batch_size, flat.shape[0])
+    cond = cond[:n] if cond is not None else None
+    z = torch.randn_like(flat[:n]).requires_grad_()
+    m = actor.sampler_steps(dtype=flat.dtype, device=flat.device)[0].shape[0]
+    with torch.enable_grad():
+        y = actor.sampler_map(cond, z)
+        v = torch.randn_like(z)
+        v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        for _ in range(config.num_power_iterations):
+            _, jv = _vjp_and_jvp(y, z, v, create_graph=False)
+            w, = torch.autograd.grad(y, z, jv, retain_graph=True)
+            v = w / w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        _, jv = _vjp_and_jvp(y, z, v.detach(), create_graph=torch.is_grad_enabled())
+    gain = jv.norm(dim=-1)
+    loss = chain_hinge(torch.log(gain.clamp_min(1e-12)).unsqueeze(-1) / m, config.threshold)
+    return loss, gain.detach()
+
+
 def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond, config: ContractionConfig):
     """Per-sample contraction loss ``[b]`` and its detached norm estimate ``[b]`` on the first
     ``config.batch_size`` samples of a batch (flattened actions ``flat``, their ``noise`` and times ``t``
@@ -112,6 +140,8 @@ def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Te
     one pass is kept: the selection would synchronise with the host every step.
     """
     config = ContractionConfig.coerce(config)
+    if config.type == "end_to_end":
+        return _end_to_end_term(actor, flat, cond, config)
     x, times, a, b, c = _penalty_points(actor, flat, noise, t, cond, config)
     m = x.shape[1]
 
