@@ -1,6 +1,6 @@
 """Figures and tables of docs/recipe.md from the committed run logs in docs/recipe_runs/.
 
-    python docs/recipe_runs/plot.py      # writes docs/recipe_runs/{toy_curves,offline_curves}.png
+    python docs/recipe_runs/plot.py      # writes docs/recipe_runs/{toy_curves,offline_curves,offline_lr_curves}.png
 """
 import csv
 import json
@@ -65,6 +65,39 @@ def offline_curves():
     plt.close(fig)
 
 
+def offline_lr_curves():
+    """The offline recipe (actor lr 3e-3): CDP / EDP / BC over 3 seeds, and the seed-0 sweep beside it."""
+    root = HERE / "offline_lr"
+    if not root.exists():
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.4), sharey=True)
+    for i, (prefix, label) in enumerate((("q2_cdp", "CDP, actor lr 3e-3"), ("q2_edp", "EDP, actor lr 3e-3"),
+                                         ("q2_bc", "MSE-BC (lr 1e-3)"))):
+        curves = [read_scalar(p / "normalized_score.csv") for p in sorted(root.glob(f"{prefix}_s*"))]
+        for c in curves:
+            axes[0].plot([r[0] for r in c], [r[1] for r in c], color=f"C{i}", lw=0.7, alpha=0.5)
+        steps = [r[0] for r in curves[0]]
+        mean = [sum(c[k][1] for c in curves) / len(curves) for k in range(len(steps))]
+        axes[0].plot(steps, mean, color=f"C{i}", lw=2.2, marker="o", label=f"{label}: mean of {len(curves)} seeds")
+    old = read_scalar(root / "q2_cdp_old_s1" / "normalized_score.csv")
+    axes[0].plot([r[0] for r in old], [r[1] for r in old], "k:", marker="x", label="CDP, old lr 1e-3 (seed 1)")
+    axes[0].axhline(76, color="k", lw=0.8, ls="--", label="target 76")
+    axes[0].set(xlabel="gradient step", ylabel="normalized score",
+                title="PointMaze UMaze, 20 episodes per point (thin: each seed)")
+    axes[0].legend(fontsize=7, loc="lower right")
+    for i, (run, label) in enumerate((("default", "lr 1e-3 (old default)"), ("lr3e3", "lr 3e-3"), ("lr1e2", "lr 1e-2"),
+                                      ("eta001", "lr 1e-3, eta 0.01"), ("lr3e3_b512", "lr 3e-3, batch 512"),
+                                      ("lr3e3_crit3e3", "lr 3e-3, critic lr 3e-3"), ("lr3e3_4k", "lr 3e-3, 4000 steps"))):
+        c = read_scalar(root / run / "normalized_score.csv")
+        axes[1].plot([r[0] for r in c], [r[1] for r in c], marker="o", color=f"C{i}", label=label)
+    axes[1].axhline(76, color="k", lw=0.8, ls="--")
+    axes[1].set(xlabel="gradient step", title="CDP, seed 0, 10 episodes per point: the sweep")
+    axes[1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(HERE / "offline_lr_curves.png", dpi=110)
+    plt.close(fig)
+
+
 def toy_table():
     """Markdown rows of toy.csv, seeds of the same setting averaged (mean, and min-max when several)."""
     groups = {}
@@ -92,4 +125,5 @@ def toy_table():
 if __name__ == "__main__":
     toy_curves()
     offline_curves()
+    offline_lr_curves()
     print(toy_table())

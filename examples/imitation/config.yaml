@@ -92,6 +92,9 @@ gmm:                      # algo=bc_gmm: robomimic's BC-GMM head (torchrl_cdp.mo
   low_noise_eval: true    # acting: each mode's std shrunk to a tiny value, so a mode's mean is played (robomimic)
 
 loss:
+  time_distribution: uniform  # diffusion times of the loss (torchrl_cdp.diffusion.training_times): uniform, power:k,
+                          # logsnr, lognormal:m,s (the toy's recipe, docs/recipe.md; not measured on these tasks)
+  loss_weighting: none    # none or min_snr:g
   ema_decay: 0.995        # the evaluated policy is an EMA of the actor (DBC: 0.995)
   ema_every: 1            # update the EMA every this many steps ...
   ema_start: 500          # ... and before this step it follows the actor

@@ -271,7 +271,9 @@ def make_actor_and_loss(cfg: DictConfig, contraction: ContractionConfig, action_
         schedule=net.schedule, prediction=net.prediction, solver=net.solver, num_steps=net.num_steps,
         time_spacing=net.time_spacing, num_extra_steps=net.num_extra_steps, denoiser_type=net.denoiser,
         denoiser_kwargs=denoiser_kwargs).to(device)
-    return actor, DBCLoss(actor, contraction=contraction)
+    return actor, DBCLoss(actor, contraction=contraction,
+                          time_distribution=cfg.loss.get("time_distribution", "uniform"),
+                          loss_weighting=cfg.loss.get("loss_weighting", "none"))
 
 
 def loss_terms(spec: runs.AlgoSpec) -> tuple[str, ...]:

@@ -41,7 +41,8 @@ replay_buffer:
 
 optim:
   gradient_steps: 3000
-  actor_lr: 1.0e-3        # EDP: 3e-4; the actor of every algo, decaying with a cosine to 0 at gradient_steps
+  actor_lr: 1.0e-3        # EDP: 3e-4; the actor of every algo, decaying with a cosine to 0 at gradient_steps;
+                          # algo=cdp and algo=edp set 3e-3 (docs/recipe.md: the CPU demo converges faster)
   critic_lr: 1.0e-3       # EDP: 3e-4; Q (and V of iql, idql); decays as the actor's for EDP / DQL, constant for the
                           # IQL critics (iql, idql), as in IQL
 
@@ -67,6 +68,9 @@ network:
 loss:
   action_approximation: true  # the actor's Q term on a one-step a0 from a noised dataset action (EDP); false: on
                               # the whole sampling chain, differentiated through every step (Diffusion-QL)
+  time_distribution: uniform  # diffusion times of the actor's loss (torchrl_cdp.diffusion.training_times): uniform,
+                          # power:k, logsnr, lognormal:m,s; docs/recipe.md: lognormal cost 15-20 points with "sample"
+  loss_weighting: none    # none or min_snr:g
   eta: 0.1                # weight of the Q term (EDP: MuJoCo 1, AntMaze medium play/diverse 2/3, Kitchen 0.005);
                           # small here: in 3000 steps the sparse-reward critic is still far from trained
   gamma: 0.99             # discount

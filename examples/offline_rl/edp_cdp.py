@@ -177,7 +177,9 @@ def build_edp(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_s
     actor = make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device)
     qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
     loss = EDPLoss(actor, qvalue, eta=cfg.loss.eta, action_approximation=cfg.loss.action_approximation,
-                   max_q_backup=cfg.loss.max_q_backup, contraction=contraction)
+                   max_q_backup=cfg.loss.max_q_backup, contraction=contraction,
+                   time_distribution=cfg.loss.get("time_distribution", "uniform"),
+                   loss_weighting=cfg.loss.get("loss_weighting", "none"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     policy = QSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.network.num_candidates,
                                        temperature=cfg.network.weight_temperature,
@@ -195,8 +197,9 @@ def build_idql(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_
     qvalue = make_qvalue_network(obs_dim, action_dim, hidden_dim=cfg.network.critic_hidden_dim).to(device)
     value = make_value_network(obs_dim, hidden_dim=cfg.idql.value_hidden_dim,
                                num_layers=cfg.idql.value_num_layers).to(device)
-    loss = IDQLLoss(actor, qvalue, value, expectile=cfg.idql.expectile,
-                    contraction=contraction)
+    loss = IDQLLoss(actor, qvalue, value, expectile=cfg.idql.expectile, contraction=contraction,
+                    time_distribution=cfg.loss.get("time_distribution", "uniform"),
+                    loss_weighting=cfg.loss.get("loss_weighting", "none"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     policy = IDQLSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.idql.num_candidates,
                                           weighting=cfg.idql.weighting, temperature=cfg.idql.temperature)
