@@ -11,7 +11,7 @@ from torchrl_cdp.modules.idql import make_value_network
 
 def test_defaults_and_round_trip():
     cfg = ContractionConfig()
-    assert not cfg.enabled and cfg.type == "step_map" and cfg.time_fraction == 1.0
+    assert not cfg.enabled and cfg.type == "frobenius_x0" and cfg.time_fraction == 1.0
     full = ContractionConfig(coef=0.5, type="chain", threshold=0.05, num_power_iterations=2, time_fraction=0.3,
                              batch_size=16, estimator="matrix_free", num_probes=2)
     assert ContractionConfig.from_dict(full.to_dict()) == full

@@ -50,7 +50,7 @@ def test_bad_algo_nodes_and_gammas_are_clear_errors():
 
 
 def test_resume_refuses_other_settings_and_upgrades_old_configs(tmp_path):
-    config = {"seed": 0, "contraction": ContractionConfig(coef=0.1, time_fraction=0.1).to_dict(),
+    config = {"seed": 0, "contraction": ContractionConfig(coef=0.1, type="step_map", time_fraction=0.1).to_dict(),
               "loss": {"eta": 1.0}, "algo": dict(SPEC), "logger": {"log_interval": 10}}
     old = {"seed": 0, "loss": {"eta": 1.0, "contraction_coef": 0.1, "contraction_type": "step_map",
                                "contraction_threshold": 0.1, "contraction_time_fraction": 0.1,

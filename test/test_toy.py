@@ -1,8 +1,10 @@
 """The paper's central claim on the 2-D toy (its Figure 3), with the package's default loss.
 
-A short seeded run: CDP (default contraction loss, coefficient 1) must concentrate the actions
-of each mode for a fixed state (lower within-mode spread than gamma 0) and make the sampler less
-sensitive to its initial noise, while every mode keeps its share. README reports the full sweep.
+Short seeded runs with the toy recipe (``ToyRunConfig``'s defaults: lognormal training times, lr 1e-2 with
+cosine decay, batch 512), a few hundred steps, on the 4-mode toy and a 2-mode task: CDP (the default
+contraction type at gamma 10, the study's choice) must make the sampler less sensitive to its initial
+noise end to end and concentrate the actions of each mode (lower within-mode spread than gamma 0), while
+every mode keeps its share. The study on converged models: docs/results.md, "The contraction study".
 """
 import pytest
 import torch
@@ -10,38 +12,37 @@ import torch
 from torchrl_cdp.contraction import DEFAULT_CONTRACTION_TYPE
 from torchrl_cdp.toy import ToyMixture, ToyRunConfig, sliced_wasserstein, train_toy
 
+GAMMA = 10.0  # the study's gamma for the default type
 
-@pytest.fixture(scope="module")
-def runs():
-    # the recipe these claims were measured with (lr 1e-3 constant, uniform times, batch 256); under the
-    # ToyRunConfig defaults since docs/recipe.md (a DBC within 1.3x of the true spread) they do not hold at
-    # 600 steps (seed 0: CDP spread 0.257 against DBC 0.203, sensitivity 0.489 against 0.388)
-    common = dict(steps=600, seed=0, eval_samples=1024, lr=1e-3, lr_schedule="constant", time_distribution="uniform",
-                  batch_size=256)
+
+@pytest.fixture(scope="module", params=[4, 2], ids=["4 modes", "2 modes"])
+def runs(request):
+    # 400 steps, seed 0 (measured: 4 modes sensitivity 0.53 -> 0.18, spread 0.29 -> 0.14; 2 modes 0.13 -> 0.06,
+    # 0.16 -> 0.11; smallest mode share unchanged)
+    common = dict(steps=400, seed=0, mixture=ToyMixture(num_modes=request.param))
     dbc = train_toy(ToyRunConfig(contraction_coef=0.0, **common))
-    cdp = train_toy(ToyRunConfig(contraction_type=DEFAULT_CONTRACTION_TYPE, contraction_coef=1.0, **common))
-    return dbc.metrics, cdp.metrics
+    cdp = train_toy(ToyRunConfig(contraction_type=DEFAULT_CONTRACTION_TYPE, contraction_coef=GAMMA, **common))
+    return request.param, dbc.metrics, cdp.metrics
+
+
+@pytest.mark.slow
+def test_default_loss_lowers_end_to_end_sensitivity(runs):
+    _, dbc, cdp = runs
+    assert cdp["sensitivity"] < 0.8 * dbc["sensitivity"], (dbc, cdp)
 
 
 @pytest.mark.slow
 def test_default_loss_concentrates_modes(runs):
-    dbc, cdp = runs
-    assert cdp["within_mode_spread"] < 0.95 * dbc["within_mode_spread"], (dbc, cdp)
-
-
-@pytest.mark.slow
-def test_default_loss_lowers_sampler_sensitivity(runs):
-    dbc, cdp = runs
-    assert cdp["sensitivity"] < dbc["sensitivity"], (dbc, cdp)
-    assert cdp["lambda_step_max"] < dbc["lambda_step_max"], (dbc, cdp)
+    _, dbc, cdp = runs
+    assert cdp["within_mode_spread"] < 0.9 * dbc["within_mode_spread"], (dbc, cdp)
 
 
 @pytest.mark.slow
 def test_default_loss_keeps_every_mode(runs):
-    _, cdp = runs
-    # 4 equal modes: each keeps at least 15% of the samples, total variation to uniform below 0.15
-    assert cdp["min_mode_share"] > 0.15, cdp
-    assert cdp["coverage_error"] < 0.15, cdp
+    modes, dbc, cdp = runs
+    # equal modes: each keeps at least 70% of its true share, and no less than 90% of what plain DBC gives it
+    assert cdp["min_mode_share"] > 0.7 / modes, cdp
+    assert cdp["min_mode_share"] > 0.9 * dbc["min_mode_share"], (dbc, cdp)
 
 
 def test_mixture_and_metrics_are_sane():

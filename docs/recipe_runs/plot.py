@@ -71,8 +71,8 @@ def offline_lr_curves():
     if not root.exists():
         return
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.4), sharey=True)
-    for i, (prefix, label) in enumerate((("q2_cdp", "CDP, actor lr 3e-3"), ("q2_edp", "EDP, actor lr 3e-3"),
-                                         ("q2_bc", "MSE-BC (lr 1e-3)"))):
+    for i, (prefix, label) in enumerate((("q2_cdp", "CDP (step_map), actor lr 3e-3"), ("q2_edp", "EDP, actor lr 3e-3"),
+                                         ("q2_bc", "MSE-BC (lr 1e-3)"), ("q3_fx0", "CDP (frobenius_x0, the default)"))):
         curves = [read_scalar(p / "normalized_score.csv") for p in sorted(root.glob(f"{prefix}_s*"))]
         for c in curves:
             axes[0].plot([r[0] for r in c], [r[1] for r in c], color=f"C{i}", lw=0.7, alpha=0.5)

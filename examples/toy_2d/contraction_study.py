@@ -258,8 +258,11 @@ def plot_study(groups, modes, path):
                 if ks:
                     stats = [_stats(groups[k][metric]) for k in ks]
                     ax.errorbar([k[2] for k in ks], [s[0] for s in stats],
-                                yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker="o", capsize=2, label=t)
+                                yerr=[0 if math.isnan(s[1]) else s[1] for s in stats], marker="o", capsize=2, label=t,
+                                color=f"C{types.index(t) % 10}")  # one colour per type in every panel
             ax.set_xscale("log")
+            if metric != "min_mode_share":
+                ax.set_yscale("log")
             ax.set_xlabel("gamma")
             ax.set_title(f"{m} modes: {metric}", fontsize=9)
     axes[0][0].legend(fontsize=7)
@@ -276,19 +279,22 @@ def plot_swap(swap, groups, modes, best, path):
 
     solvers = list(dict.fromkeys(s for s, _ in SOLVER_SWAP_GRID))
     fig, axes = plt.subplots(len(modes), len(solvers), figsize=(3.2 * len(solvers), 2.9 * len(modes)), squeeze=False)
+    # DBC and every variant run with more than one seed on some task (the candidates), the chosen one always;
+    # the same colour for a variant in every panel
+    shown = [("none", 0.0)] + sorted({(k[1], k[2]) for k, g in groups.items() if k[1] != "none" and len(g["seed"]) > 1})
+    if best and best not in shown:
+        shown.append(best)
     for i, m in enumerate(modes):
-        # DBC, and per penalty type its gamma 1 run (and the chosen variant, if any)
-        shown = [("none", 0.0)] + [(k[1], k[2]) for k in groups if k[0] == m and k[1] != "none" and k[2] == 1.0]
-        if best and best not in shown:
-            shown.append(best)
         for j, solver in enumerate(solvers):
             ax = axes[i][j]
             steps = [n for s, n in SOLVER_SWAP_GRID if s == solver]
-            for t, c in shown:
+            for n_line, (t, c) in enumerate(shown):
                 vals = [_stats([s["distance"] for s in swap[(m, t, c, solver, n)]])[0] if swap[(m, t, c, solver, n)]
                         else float("nan") for n in steps]
-                ax.plot(steps, vals, marker="o", label="DBC" if t == "none" else f"{t} {c:g}")
+                ax.plot(steps, vals, marker="o", label="DBC" if t == "none" else f"{t} {c:g}", color=f"C{n_line % 10}")
             ax.set_xscale("log")
+            ax.set_xticks(steps, [str(n) for n in steps])
+            ax.minorticks_off()
             ax.set_title(f"{m} modes: {solver}", fontsize=9)
             ax.set_xlabel("sampling steps")
             if j == 0:

@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 __all__ = ["ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS"]
 
-#: chosen by the toy study's measurements (docs/results.md, "2-D toy")
-DEFAULT_CONTRACTION_TYPE = "step_map"
+#: chosen by the contraction study on converged toy models (docs/results.md, "The contraction study"): the one
+#: form that lowered end-to-end sensitivity and within-mode spread on both tasks without losing a mode (gamma 10)
+DEFAULT_CONTRACTION_TYPE = "frobenius_x0"
 ESTIMATORS = ("auto", "exact", "matrix_free")
 
 

@@ -1,8 +1,8 @@
 # The contraction term's form: torchrl_cdp.ContractionConfig's fields (docs/examples.md, "The contraction
 # group"); gamma (coef) is the algo's (algo/*.yaml), or contraction.coef=... on the command line.
-# default: the package's default penalty, step_map: a hinge on the solver step map's largest singular value,
-# 0 while every step contracts by more than beta.
-type: step_map
+# default: the package's default penalty, frobenius_x0 (the authors' form): mean((J_x0_sym + beta I)^2) on the
+# predicted clean action (docs/method.md, "The default loss"; step_map.yaml: the previous default).
+type: frobenius_x0
 threshold: 0.1            # beta
 num_power_iterations: 3
 time_fraction: 1.0        # every diffusion time (the authors' imitation setting)
