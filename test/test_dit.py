@@ -237,7 +237,7 @@ def test_dbc_loss_on_chunks_uses_the_matrix_free_estimator(monkeypatch):
     assert actor.denoiser.blocks[0].qkv.weight.grad.abs().sum() > 0
 
 
-def test_default_step_map_term_on_chunks_runs():
+def test_default_contraction_term_on_chunks_runs():
     actor = make_chunk_actor()
     loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, batch_size=2))
     _warm_up(loss_fn, steps=1)

@@ -142,7 +142,8 @@ def test_every_algo_composes_and_builds_its_row(algo):
     assert acted.shape == (3, horizon, 7) and bool((acted.abs() <= 1).all())
 
 
-@pytest.mark.parametrize("preset, kind", [("default", "step_map"), ("none", "step_map"), ("frobenius", "frobenius"),
+@pytest.mark.parametrize("preset, kind", [("default", "frobenius_x0"), ("none", "frobenius_x0"),
+                                          ("step_map", "step_map"), ("frobenius", "frobenius"),
                                           ("eigen", "eigen"), ("frobenius_x0", "frobenius_x0"),
                                           ("rayleigh_x0", "rayleigh_x0")])
 def test_contraction_presets_keep_the_imitation_settings_and_the_rows_gamma(preset, kind):

@@ -165,8 +165,8 @@ def test_the_algo_file_names_the_run_whatever_gamma_and_bad_rows_are_refused():
         spec_of(composed(["algo.actor=transformer"]))
 
 
-PRESETS = {"default": "step_map", "none": "step_map", "frobenius": "frobenius", "eigen": "eigen",
-           "frobenius_x0": "frobenius_x0", "rayleigh_x0": "rayleigh_x0"}
+PRESETS = {"default": "frobenius_x0", "none": "frobenius_x0", "step_map": "step_map", "frobenius": "frobenius",
+           "eigen": "eigen", "frobenius_x0": "frobenius_x0", "rayleigh_x0": "rayleigh_x0"}
 
 
 @pytest.mark.parametrize("preset", list(PRESETS))

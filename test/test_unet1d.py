@@ -264,7 +264,7 @@ def test_dbc_loss_contraction_on_chunks_reaches_every_parameter():
     reached = {n for n, p in actor.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
     assert reached == {n for n, _ in actor.named_parameters()} - {"denoiser.final.1.bias"}
     assert all(torch.isfinite(p.grad).all() for p in actor.parameters() if p.grad is not None)
-    # the package's default term (step_map) on a sub-batch runs too
+    # the package's default term (frobenius_x0) on a sub-batch runs too
     loss_fn = DBCLoss(actor, contraction=dict(coef=1.0, batch_size=2))
     out = loss_fn(chunk_td(seed=6))
     assert torch.isfinite(out["lambda_max"]) and out["contraction_violation"] >= 0
