@@ -4,8 +4,6 @@
 
     python docs/recipe_runs/offline_run.py [hydra overrides ...]
 """
-import copy
-import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -13,17 +11,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 import patch  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
-EXAMPLE = ROOT / "examples" / "offline_rl" / "edp_cdp.py"
-
 
 def main():
     td, lw = patch.apply()
     print(f"training times: {td}, weighting: {lw}", flush=True)
-    spec = importlib.util.spec_from_file_location("edp_cdp_example", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    sys.argv[0] = str(EXAMPLE)
-    spec.loader.exec_module(mod)
+    mod = patch.load_offline_example()
     variants = [int(v) for v in os.environ.get("CDP_EVAL_VARIANTS", "").split(",") if v]
     original = mod.evaluate
 
@@ -42,12 +34,7 @@ def main():
             metrics[f"eval/n{n}_{key.split('/')[1]}"] = extra[key]
         return metrics
 
-    mod.evaluate = evaluate
-    inner = mod.main
-    while hasattr(inner, "__wrapped__"):
-        inner = inner.__wrapped__
-    inner.__module__ = "__main__"  # Hydra then finds config.yaml beside the script's file
-    mod.main()
+    patch.run_offline_example(mod, evaluate)
 
 
 if __name__ == "__main__":

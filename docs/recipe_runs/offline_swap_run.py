@@ -5,21 +5,17 @@ scores land in the run's logs as eval/swap_<solver>_<steps>_normalized_score (an
 
     python docs/recipe_runs/offline_swap_run.py [hydra overrides ...]
 """
-import importlib.util
 import sys
 from pathlib import Path
 
 from torchrl_cdp.contraction import SOLVER_SWAP_GRID
 
-ROOT = Path(__file__).resolve().parents[2]
-EXAMPLE = ROOT / "examples" / "offline_rl" / "edp_cdp.py"
+sys.path.insert(0, str(Path(__file__).parent))
+import patch  # noqa: E402
 
 
 def main():
-    spec = importlib.util.spec_from_file_location("edp_cdp_example", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    sys.argv[0] = str(EXAMPLE)
-    spec.loader.exec_module(mod)
+    mod = patch.load_offline_example()
     original = mod.evaluate
 
     def evaluate(agent, env, cfg, step, ref, diagnostic_obs):
@@ -41,12 +37,7 @@ def main():
             actor.solver, actor.num_steps = saved
         return metrics
 
-    mod.evaluate = evaluate
-    inner = mod.main
-    while hasattr(inner, "__wrapped__"):
-        inner = inner.__wrapped__
-    inner.__module__ = "__main__"  # Hydra then finds config.yaml beside the script's file
-    mod.main()
+    patch.run_offline_example(mod, evaluate)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,10 @@
 $CDP_TIME_DIST (weighted by $CDP_LOSS_WEIGHTING), so the example scripts run the recipe without
 being edited (they do not pass the keywords yet). Used only to produce the tables of docs/recipe.md."""
 import functools
+import importlib.util
 import os
+import sys
+from pathlib import Path
 
 from torchrl_cdp.objectives import DBCLoss, EDPLoss, IDQLLoss
 
@@ -22,3 +25,25 @@ def apply(time_distribution=None, loss_weighting=None):
 
         cls.__init__ = patched
     return time_distribution, loss_weighting
+
+
+OFFLINE_EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "offline_rl" / "edp_cdp.py"
+
+
+def load_offline_example():
+    """examples/offline_rl/edp_cdp.py as a module (its Hydra main not run)."""
+    spec = importlib.util.spec_from_file_location("edp_cdp_example", OFFLINE_EXAMPLE)
+    mod = importlib.util.module_from_spec(spec)
+    sys.argv[0] = str(OFFLINE_EXAMPLE)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run_offline_example(mod, evaluate):
+    """Run the example's Hydra main (command-line overrides from sys.argv) with ``evaluate`` in place of its own."""
+    mod.evaluate = evaluate
+    inner = mod.main
+    while hasattr(inner, "__wrapped__"):
+        inner = inner.__wrapped__
+    inner.__module__ = "__main__"  # Hydra then finds config.yaml beside the script's file
+    mod.main()
