@@ -1,6 +1,6 @@
 """Figures and tables of docs/recipe.md from the committed run logs in docs/recipe_runs/.
 
-    python docs/recipe_runs/plot.py      # writes docs/recipe_runs/{toy_curves,offline_curves,offline_lr_curves}.png
+    python docs/recipe_runs/plot.py      # writes docs/recipe_runs/{toy_curves,offline_curves,offline_lr_curves,offline_swap}.png
 """
 import csv
 import json
@@ -98,6 +98,41 @@ def offline_lr_curves():
     plt.close(fig)
 
 
+SWAP = (("dpmsolver++_2m", 5), ("dpmsolver++_2m", 10), ("dpmsolver++_2m", 15), ("dpmsolver++_2m", 50), ("ddim", 5),
+        ("ddim", 10), ("euler", 10), ("ddpm", 100))  # torchrl_cdp.contraction.SOLVER_SWAP_GRID, as run
+
+
+def offline_swap():
+    """PointMaze solver swap (docs/recipe_runs/offline_swap/<run>/): a table on stdout and offline_swap.png."""
+    root = HERE / "offline_swap"
+    if not root.exists():
+        return ""
+    scores = {}
+    for prefix, label in (("sw_edp", "EDP"), ("sw_cdp", "CDP (`frobenius_x0`, gamma 0.1)")):
+        runs = sorted(root.glob(f"{prefix}_s*"))
+        scores[label] = [[read_scalar(r / f"swap_{sv}_{n}_normalized_score.csv")[-1][1] for sv, n in SWAP] for r in runs]
+    lines = ["| algorithm | seeds | " + " | ".join(f"{sv.replace('dpmsolver++_2m', 'DPM++')} {n}" for sv, n in SWAP)
+             + " | range over samplers |", "|---|---|" + "---|" * (len(SWAP) + 1)]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for i, (label, per_run) in enumerate(scores.items()):
+        means = [sum(r[k] for r in per_run) / len(per_run) for k in range(len(SWAP))]
+        spreads = [max(r) - min(r) for r in per_run]
+        lines.append(f"| {label} | {len(per_run)} | " + " | ".join(
+            f"{m:.1f} ({min(r[k] for r in per_run):.1f}-{max(r[k] for r in per_run):.1f})" for k, m in enumerate(means))
+            + f" | {sum(spreads) / len(spreads):.1f} (mean over seeds of max - min) |")
+        for r in per_run:
+            ax.plot(range(len(SWAP)), r, color=f"C{i}", lw=0.7, alpha=0.5)
+        ax.plot(range(len(SWAP)), means, color=f"C{i}", lw=2.2, marker="o", label=f"{label}, mean of {len(per_run)} seeds")
+    ax.set_xticks(range(len(SWAP)), [f"{sv.replace('dpmsolver++_2m', 'DPM++')}\n{n}" for sv, n in SWAP], fontsize=8)
+    ax.set(ylabel="normalized score (20 episodes)",
+           title="PointMaze UMaze, trained with DPM++ 15 steps, sampled with each (thin: each seed)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(HERE / "offline_swap.png", dpi=110)
+    plt.close(fig)
+    return "\n".join(lines)
+
+
 def toy_table():
     """Markdown rows of toy.csv, seeds of the same setting averaged (mean, and min-max when several)."""
     groups = {}
@@ -126,4 +161,5 @@ if __name__ == "__main__":
     toy_curves()
     offline_curves()
     offline_lr_curves()
+    print(offline_swap())
     print(toy_table())
