@@ -11,6 +11,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from torchrl_cdp.contraction import SOLVER_SWAP_GRID as SWAP  # noqa: E402  (the grid the swap runs used)
+
 HERE = Path(__file__).parent
 TRUTH = 0.113
 
@@ -98,8 +100,6 @@ def offline_lr_curves():
     plt.close(fig)
 
 
-SWAP = (("dpmsolver++_2m", 5), ("dpmsolver++_2m", 10), ("dpmsolver++_2m", 15), ("dpmsolver++_2m", 50), ("ddim", 5),
-        ("ddim", 10), ("euler", 10), ("ddpm", 100))  # torchrl_cdp.contraction.SOLVER_SWAP_GRID, as run
 
 
 def offline_swap():

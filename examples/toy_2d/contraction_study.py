@@ -2,7 +2,7 @@
 
 For every task (a toy with 4 or 2 action modes), penalty type, gamma and seed, one actor is trained
 with the toy recipe (``ToyRunConfig``: 3000 steps, lognormal training times, lr 1e-2 with cosine decay,
-batch 512; plain DBC reaches about 1.3x the true within-mode spread), then measured with
+batch 512; plain DBC reaches about 1.2x the true within-mode spread), then measured with
 :func:`torchrl_cdp.toy.evaluate_toy` (end-to-end sampler sensitivity ``|d a_0 / d a_T|``, within-mode
 spread, smallest mode share, centre error, sliced W2 distance to the true distribution, the step's cost)
 and, trained once, evaluated with every sampler of
