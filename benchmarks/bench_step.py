@@ -134,12 +134,23 @@ def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "re
                        [size["batch"]])
     assert math.prod(obs_shape) > 0
 
-    def fn():
+    def step():
         out = loss(batch)
         optim.zero_grad(set_to_none=True)
         (out["loss_diffusion"] + out["loss_contraction"]).backward()
         optim.step()
 
+    # an amortised term (``every = k``) is computed on one step in k: one call runs a whole cycle of k steps,
+    # and the worker reports its time per step
+    every = (contraction or {}).get("every", 1)
+    if every == 1:
+        return step
+
+    def fn():
+        for _ in range(every):
+            step()
+
+    fn.steps_per_call = every
     return fn
 
 
@@ -199,7 +210,13 @@ CONTRACTION_SETTINGS = {
     "matrix_free": dict(estimator="matrix_free"),
     "matrix_free, 1 power iteration": dict(estimator="matrix_free", num_power_iterations=1),
     "matrix_free, 1 power iteration, batch 32": dict(estimator="matrix_free", num_power_iterations=1, batch_size=32),
+    "matrix_free, 1 power iteration, batch 16": dict(estimator="matrix_free", num_power_iterations=1, batch_size=16),
+    "every 4 (per step, over a cycle of 4)": dict(every=4),
+    "every 16 (per step, over a cycle of 16)": dict(every=16),
+    "batch 32, every 4 (per step)": dict(batch_size=32, every=4),
+    "step_map (the default before frobenius_x0)": dict(type="step_map"),
     "chain, batch 16": dict(type="chain", batch_size=16),
+    "end_to_end, batch 8, 1 power iteration": dict(type="end_to_end", batch_size=8, num_power_iterations=1),
 }
 CONTRACTION_SIZES = {
     "d4rl": (dict(obs_dim=HOPPER["obs_dim"], action_dim=HOPPER["action_dim"], batch=HOPPER["batch"]), "dql_mlp"),
@@ -232,9 +249,10 @@ def serve(group: str, threads: int, only: list[str] | None = None) -> None:
         if cmd[0] != "run":
             break
         fn = cases[cmd[1]]
+        per = getattr(fn, "steps_per_call", 1)  # a case timing a cycle of steps reports the time per step
         cpu, start = time.process_time(), time.perf_counter()
         fn()
-        print(f"ms {1e3 * (time.perf_counter() - start)} {1e3 * (time.process_time() - cpu)}", flush=True)
+        print(f"ms {1e3 * (time.perf_counter() - start) / per} {1e3 * (time.process_time() - cpu) / per}", flush=True)
 
 
 # --- the driver ---------------------------------------------------------------------------------------

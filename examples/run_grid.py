@@ -10,7 +10,8 @@ GRID is one of :data:`GRIDS`:
 
 - ``offline results``: EDP against CDP on the local PointMaze UMaze and Medium datasets with full data, 10% of
   the episodes and noisy actions (N(0, 0.1^2) on every dataset action), 3 seeds: 36 runs of the quick CPU config,
-  evaluated once at the end (10 episodes); then ``examples/offline_rl/aggregate.py``.
+  evaluated every 1000 steps (10 episodes; the curves show where each run stands); then
+  ``examples/offline_rl/aggregate.py`` (table, bars, curves).
 - ``offline baselines``: every row of the paper's Table 1 (BC, IQL, DQL, EDP, IDQL, CDP) on the same datasets,
   full data, 3 seeds; then ``examples/paper_tables.py offline``.
 - ``imitation results``: DBC against CDP on scripted Lift demos (50) with all demos, 10% and noisy actions,
@@ -65,7 +66,7 @@ class Grid:
 
 
 GRIDS = {
-    ("offline", "results"): Grid(("edp", "cdp"), ("full", "data10", "noisy"), ("logger.eval_iter=3000",), "aggregate"),
+    ("offline", "results"): Grid(("edp", "cdp"), ("full", "data10", "noisy"), ("logger.eval_iter=1000",), "aggregate"),
     ("offline", "baselines"): Grid(("bc", "iql", "dql", "edp", "idql", "cdp"), ("full",), ("logger.eval_iter=3000",),
                                    "paper"),
     ("imitation", "results"): Grid(("dbc", "cdp"), ("full", "data10", "noisy"),
@@ -119,7 +120,8 @@ def commands(family: str, grid_name: str, out: str, overrides: list[str], *, alg
                                      dataset, "seed=0,1,2", *gamma_args, *SETTINGS[setting], *grid.evaluation,
                                      "logger.progress_bar=false", *overrides])
     if grid.table == "aggregate":
-        out_commands.append([python, "examples/offline_rl/aggregate.py", out, "--plot", f"{out}/results.png"])
+        out_commands.append([python, "examples/offline_rl/aggregate.py", out, "--plot", f"{out}/results.png",
+                             "--curves", f"{out}/curves.png"])
     else:
         out_commands.append([python, "examples/paper_tables.py", family, out, *extra_dirs,
                              "--out", f"{out}/paper_table.md", "--plot", f"{out}/paper_table.png"])

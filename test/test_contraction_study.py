@@ -68,3 +68,11 @@ def test_study_rejects_bad_arguments(study, tmp_path):
         study.parse_args(["--types", "no_such_penalty", "--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         study.parse_args(["--coefs", "0", "--out", str(tmp_path)])
+
+
+def test_variant_labels_name_every_non_default_setting(study):
+    assert study.label("frobenius_x0") == "frobenius_x0"
+    assert study.label("frobenius_x0", every=8) == "frobenius_x0/e8"
+    assert study.label("end_to_end", batch=8, power_iterations=1, every=4) == "end_to_end/b8/p1/e4"
+    assert study.label("frobenius_x0", batch=8) == "frobenius_x0"  # the sub-batch is chain's and end_to_end's only
+    assert study.run_key(4, "frobenius_x0", 10.0, 1, 3000, every=16) == "m4/frobenius_x0/e16/10/s1/3000"

@@ -160,12 +160,13 @@ def test_joblib_sweep_over_coef_and_seed_then_aggregate(tmp_path, minari_root):
     for run in runs:
         config = load_checkpoint(run / "checkpoints" / "ckpt_00000020.pt")["config"]
         assert check_scalars(read_scalars(run), required_metrics(config) + POINTMAZE_METRICS, final_step=20) == []
-    figure = tmp_path / "bars.png"
-    agg = subprocess.run([sys.executable, str(AGGREGATE), str(sweep), "--plot", str(figure)], capture_output=True,
-                         text=True, timeout=120)
+    figure, curves = tmp_path / "bars.png", tmp_path / "curves.png"
+    agg = subprocess.run([sys.executable, str(AGGREGATE), str(sweep), "--plot", str(figure), "--curves", str(curves)],
+                         capture_output=True, text=True, timeout=120)
     assert agg.returncode == 0, agg.stderr
-    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"wrote {figure}" in agg.stdout
-    agg.stdout = agg.stdout.replace(f"wrote {figure}\n", "")
+    for png in (figure, curves):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"wrote {png}" in agg.stdout
+        agg.stdout = agg.stdout.replace(f"wrote {png}\n", "")
     rows = [line.split("|")[1:-1] for line in agg.stdout.splitlines() if line.startswith("| pointmaze")]
     assert [(row[1].strip(), row[2].strip()) for row in rows] == [("0.0", "2"), ("0.1", "2")]  # coef, runs
     assert "±" in rows[0][4] and (sweep / "results.md").read_text() == agg.stdout

@@ -377,7 +377,8 @@ def test_offline_grids_dry_run(tmp_path):
     assert [(overrides(c)["replay_buffer.data_fraction"], overrides(c)["replay_buffer.action_noise"]) for c in train] \
         == [("1.0", "0.0"), ("0.1", "0.0"), ("1.0", "0.1")]
     assert all(overrides(c)["algo"] == "edp,cdp" and c[-1] == "network.hidden_dim=64" for c in train)
-    assert table == ["python", "examples/offline_rl/aggregate.py", str(out), "--plot", f"{out}/results.png"]
+    assert table == ["python", "examples/offline_rl/aggregate.py", str(out), "--plot", f"{out}/results.png",
+                     "--curves", f"{out}/curves.png"]
 
 
 def test_imitation_grids_dry_run(tmp_path):

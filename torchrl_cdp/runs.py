@@ -209,7 +209,7 @@ def upgrade_saved_config(saved: dict, current: dict) -> dict:
 
     - the contraction settings, ``loss.contraction_coef`` ... before the ``contraction`` group, move to
       ``contraction.coef`` ...; the fields they lacked take :class:`~torchrl_cdp.contraction.ContractionConfig`'s
-      defaults (what the losses ran with);
+      defaults (what the losses ran with); so do the fields a ``contraction`` node lacks (``every``, added later);
     - the algorithm's identity (``algo.family``, ``algo.loss``, ...): a checkpoint whose ``algo`` node has its name
       only gets the current node when the names agree.
 
@@ -220,6 +220,8 @@ def upgrade_saved_config(saved: dict, current: dict) -> dict:
         {'algo': {'name': 'iql', 'loss': 'iql'}}
         >>> upgrade_saved_config({"loss": {"contraction_coef": 0.1, "eta": 1.0}}, {})["contraction"]["coef"]
         0.1
+        >>> upgrade_saved_config({"contraction": {"coef": 0.1}}, {})["contraction"]["every"]
+        1
     """
     loss = saved.get("loss")
     if "contraction" not in saved and isinstance(loss, Mapping) and "contraction_coef" in loss:
@@ -228,6 +230,12 @@ def upgrade_saved_config(saved: dict, current: dict) -> dict:
         moved = {new: loss[old] for old, new in LEGACY_CONTRACTION_KEYS.items() if old in loss}
         saved = {**saved, "loss": {k: v for k, v in loss.items() if k not in LEGACY_CONTRACTION_KEYS},
                  "contraction": {**ContractionConfig().to_dict(), **moved}}
+    elif isinstance(saved.get("contraction"), Mapping):
+        from torchrl_cdp.contraction import ContractionConfig
+
+        missing = {k: v for k, v in ContractionConfig().to_dict().items() if k not in saved["contraction"]}
+        if missing:
+            saved = {**saved, "contraction": {**saved["contraction"], **missing}}
     algo, now = saved.get("algo"), current.get("algo")
     if isinstance(algo, Mapping) and isinstance(now, Mapping) and set(algo) == {"name"} \
             and algo["name"] == now.get("name"):

@@ -1,6 +1,7 @@
 """Aggregate the runs of a Hydra multirun of ``edp_cdp.py`` into mean +- std tables (Markdown).
 
     python examples/offline_rl/aggregate.py multirun/edp_cdp/<date>/<time> [--last 3] [--out table.md] [--plot fig.png]
+                                            [--curves curves.png]
 
 Every folder below the given one that holds ``.hydra/config.yaml`` is a run. A run contributes the
 last logged value of each metric (``--last K``: the mean of its last K values; for the evaluation
@@ -11,7 +12,9 @@ settings); each group reports the mean and the standard deviation over its runs 
 like the per-episode std of the evaluation). The table is printed and written to
 ``<dir>/results.md`` (or ``--out``). ``--plot`` also draws the score (normalized score, else success
 rate) and the sampler sensitivity of every group as bars with the std as error bars, one colour per
-``contraction.coef``, so CDP stands beside its baseline. Works for the runs of
+``contraction.coef``, so CDP stands beside its baseline. ``--curves`` draws where each group stands over
+training (convergence): the mean ± std over its seeds of the score at every evaluation and of the
+diffusion loss per log interval, against the gradient step. Works for the runs of
 ``examples/offline_rl/edp_cdp.py`` and of ``examples/imitation/dbc_cdp.py``.
 """
 from __future__ import annotations
@@ -37,6 +40,8 @@ METRICS = {  # column title: logged metric
     "loss_contraction": "train/loss_contraction",
     "loss_qvalue": "train/loss_qvalue",
 }
+#: what ``--curves`` draws over training: the score (the first one logged) and the diffusion loss
+CURVES = ("eval/normalized_score", "eval/success_rate", "train/loss_diffusion")
 # settings that never split groups (the algorithm splits them by its name; the rest of its algo node follows it)
 IGNORED = ("seed", "resume", "logger.", "compile.", "network.device", "network.num_threads", "env.serial",
            "replay_buffer.root", *(f"algo.{f.name}" for f in fields(AlgoSpec) if f.name != "name"))
@@ -70,7 +75,8 @@ def run_record(run_dir: Path, last: int) -> dict:
         if rows:
             values[title] = float(np.mean([value for _, value in rows[-last:]]))
     steps = max((rows[-1][0] for rows in scalars.values() if rows), default=0)
-    return {"dir": run_dir, "config": config, "values": values, "steps": steps}
+    curves = {name: list(scalars[name]) for name in CURVES if scalars.get(name)}
+    return {"dir": run_dir, "config": config, "values": values, "steps": steps, "curves": curves}
 
 
 def fmt(values: list[float]) -> str:
@@ -161,12 +167,61 @@ def plot(records: list[dict], path: Path) -> None:
     tmp.replace(path)
 
 
+def _mean_curve(members: list[dict], name: str):
+    """Steps logged by every member, and the mean and std over members at each."""
+    rows = [dict(r["curves"][name]) for r in members if name in r["curves"]]
+    if not rows:
+        return None
+    steps = sorted(set.intersection(*(set(r) for r in rows)))
+    values = np.array([[r[s] for s in steps] for r in rows])
+    return np.array(steps), values.mean(0), values.std(0), len(rows)
+
+
+def plot_curves(records: list[dict], path: Path) -> None:
+    """Convergence: per group, the mean ± std over seeds of the score at each evaluation and of the diffusion
+    loss per log interval against the gradient step (one line per group, dashed for contraction.coef 0)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    group_keys, groups = group_records(records)
+    coef_index = group_keys.index("contraction.coef")
+    score = next((n for n in CURVES[:2] if any(n in r["curves"] for r in records)), None)
+    names = [n for n in (score, "train/loss_diffusion") if n is not None]
+    fig, axes = plt.subplots(1, len(names), figsize=(7 * len(names), 4.6), squeeze=False)
+    for key in sorted(groups, key=_order):
+        label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, key))
+        style = "--" if float(key[coef_index]) == 0 else "-"
+        for ax, name in zip(axes[0], names):
+            curve = _mean_curve(groups[key], name)
+            if curve is None:
+                continue
+            steps, mean, std, n = curve
+            line, = ax.plot(steps, mean, style, marker="o" if name.startswith("eval/") else None, ms=3,
+                            label=f"{label} (n={n})")
+            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+    for ax, name in zip(axes[0], names):
+        ax.set(xlabel="gradient step", ylabel=name, title=f"{name}: mean ± std over seeds")
+        if name.startswith("train/"):
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("root", type=Path, help="a multirun folder (or any folder holding run folders)")
     parser.add_argument("--last", type=int, default=1, help="average each run's last K evaluations (default 1)")
     parser.add_argument("--out", type=Path, default=None, help="Markdown file (default <root>/results.md)")
     parser.add_argument("--plot", type=Path, default=None, help="also draw score and sensitivity bars into this PNG")
+    parser.add_argument("--curves", type=Path, default=None,
+                        help="also draw each group's score and diffusion loss over training into this PNG")
     args = parser.parse_args(argv)
     if args.last < 1:
         parser.error(f"--last must be >= 1, got {args.last}")
@@ -190,6 +245,9 @@ def main(argv=None) -> int:
     if args.plot is not None:
         plot(logged, args.plot)
         print(f"wrote {args.plot}")
+    if args.curves is not None:
+        plot_curves(logged, args.curves)
+        print(f"wrote {args.curves}")
     return 0
 
 

@@ -16,7 +16,7 @@ Example:
     >>> ContractionConfig.from_dict({"gamma": 1.0})
     Traceback (most recent call last):
     ...
-    ValueError: unknown contraction setting(s) ['gamma']; expected keys among ['batch_size', 'coef', 'estimator', 'num_power_iterations', 'num_probes', 'threshold', 'time_fraction', 'type']
+    ValueError: unknown contraction setting(s) ['gamma']; expected keys among ['batch_size', 'coef', 'estimator', 'every', 'num_power_iterations', 'num_probes', 'threshold', 'time_fraction', 'type']
 """
 from __future__ import annotations
 
@@ -52,6 +52,10 @@ class ContractionConfig:
         batch_size: penalise only the first ``batch_size`` samples of a batch (``None`` = all).
         estimator: ``"auto"`` (exact Jacobians up to action size 16), ``"exact"`` or ``"matrix_free"``.
         num_probes: Hutchinson probes of the matrix-free Frobenius estimators.
+        every: amortise the term (lazy regularisation): a loss computes it on one training call in ``every``,
+            weighted by ``every * coef`` so that its mean over calls is unchanged, and adds 0 on the others
+            (logging the last computed ``lambda_max`` and violation). Calls without grad (evaluation)
+            always compute it, weighted by ``coef``. ``1``: every call (the paper).
     """
 
     coef: float = 0.0
@@ -62,6 +66,7 @@ class ContractionConfig:
     batch_size: int | None = None
     estimator: str = "auto"
     num_probes: int = 1
+    every: int = 1
 
     def __post_init__(self):
         from .losses import PENALTIES, SAMPLER_PENALTIES  # the registry lives with the penalties
@@ -94,6 +99,9 @@ class ContractionConfig:
         set_(self, "num_probes", _number("num_probes", self.num_probes, int))
         if self.num_probes < 1:
             raise ValueError(f"contraction num_probes must be >= 1, got {self.num_probes}")
+        set_(self, "every", _number("every", self.every, int))
+        if self.every < 1:
+            raise ValueError(f"contraction every must be >= 1, got {self.every} (1: the term on every training call)")
 
     @property
     def enabled(self) -> bool:

@@ -7,7 +7,8 @@ from tensordict import TensorDictBase
 from ..contraction.config import ContractionConfig
 from ..contraction.losses import AUTO_EXACT_MAX_DIM, STEP_MAP_TYPES, chain_hinge, contraction_penalty, penalty_times
 
-__all__ = ["ContractionConfig", "diffusion_loss", "contraction_term", "contraction_loss", "behaviour_cloning_terms"]
+__all__ = ["ContractionConfig", "ContractionClock", "diffusion_loss", "contraction_term", "contraction_loss",
+           "behaviour_cloning_terms"]
 
 #: hinge penalties: a sample that meets the bound contributes exactly 0 to the loss and its gradient
 _HINGES = ("step_map", "step_norm", "chain")
@@ -165,21 +166,65 @@ def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Te
     return out, lam
 
 
-def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond):
+class ContractionClock:
+    """Which training calls of a loss compute an amortised contraction term (``ContractionConfig.every``),
+    and the statistics of the last call that did. Each loss holds one; a call without grad (evaluation)
+    neither advances it nor skips the term.
+
+    Examples:
+        >>> from torchrl_cdp.contraction import ContractionConfig
+        >>> clock, cfg = ContractionClock(), ContractionConfig(coef=1.0, every=3)
+        >>> [clock.due(cfg) for _ in range(6)]
+        [True, False, False, True, False, False]
+    """
+
+    def __init__(self):
+        self.calls = 0
+        self.last: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def due(self, config: ContractionConfig) -> bool:
+        if config.every == 1 or not torch.is_grad_enabled():
+            return True
+        due = self.calls % config.every == 0
+        self.calls += 1
+        return due
+
+    def __repr__(self):
+        return f"{type(self).__name__}(calls={self.calls})"
+
+
+def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond,
+                     clock: ContractionClock | None = None):
     """The one way a loss adds the contraction term to an actor objective: ``(config.coef * mean(L_c)``,
     detached mean norm estimate, detached mean unweighted penalty``)``; without contraction (``coef = 0``)
-    ``(0, NaN, NaN)`` and no Jacobian is computed. Call it with the actor's parameters in place."""
+    ``(0, NaN, NaN)`` and no Jacobian is computed. Call it with the actor's parameters in place.
+
+    With ``config.every = k > 1`` and the loss's ``clock``, a training call computes the term only when the
+    clock says so, weighted by ``k * coef``; the other calls return 0 and the last computed statistics (NaN
+    before the first).
+    """
     if not config.enabled:
         nan = torch.full((), float("nan"), device=flat.device)
         return torch.zeros((), device=flat.device, dtype=flat.dtype), nan, nan
+    if clock is not None and not clock.due(config):
+        if clock.last is None:
+            nan = torch.full((), float("nan"), device=flat.device)
+            return torch.zeros((), device=flat.device, dtype=flat.dtype), nan, nan
+        return torch.zeros((), device=flat.device, dtype=flat.dtype), *clock.last
     penalty, lam = contraction_term(actor, flat, noise, t, cond, config)
-    return config.coef * penalty.mean(), lam.detach().mean(), penalty.detach().mean()
+    stats = (lam.detach().mean(), penalty.detach().mean())
+    if clock is not None:
+        clock.last = stats
+    weight = config.coef * (config.every if torch.is_grad_enabled() else 1)
+    return weight * penalty.mean(), *stats
 
 
-def behaviour_cloning_terms(actor, action: torch.Tensor, observation, config: ContractionConfig, **diffusion_kwargs):
+def behaviour_cloning_terms(actor, action: torch.Tensor, observation, config: ContractionConfig,
+                            clock: ContractionClock | None = None, **diffusion_kwargs):
     """The actor objective of :class:`~torchrl_cdp.DBCLoss` and :class:`~torchrl_cdp.objectives.IDQLLoss`:
     per-sample diffusion loss ``[*B]`` and :func:`contraction_loss` on the same data and noise. Call it
     with the actor's parameters in place (``params.to_module(actor)``); ``diffusion_kwargs`` go to
-    :func:`diffusion_loss` (``time_distribution``, ``loss_weighting``)."""
+    :func:`diffusion_loss` (``time_distribution``, ``loss_weighting``); ``clock`` amortises the term
+    (:class:`ContractionClock`)."""
     loss_diff, flat, noise, t, cond = diffusion_loss(actor, action, observation, **diffusion_kwargs)
-    return (loss_diff, *contraction_loss(actor, config, flat, noise, t, cond))
+    return (loss_diff, *contraction_loss(actor, config, flat, noise, t, cond, clock))

@@ -11,7 +11,7 @@ from torchrl.objectives.common import LossModule
 
 from ..contraction.config import ContractionConfig
 from ..diffusion.training_times import diffusion_options
-from .common import behaviour_cloning_terms
+from .common import ContractionClock, behaviour_cloning_terms
 
 __all__ = ["DBCLoss"]
 
@@ -80,6 +80,7 @@ class DBCLoss(LossModule):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         self.contraction = ContractionConfig.coerce(contraction)
+        self._contraction_clock = ContractionClock()  # contraction.every > 1: which calls compute the term
         self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self.convert_to_functional(actor_network, "actor_network")
         self.reduction = reduction
@@ -121,7 +122,8 @@ class DBCLoss(LossModule):
             observation = tensordict.get(obs_keys[0]) if obs_keys else None
         with self.actor_network_params.to_module(self.actor_network):
             loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
-                self.actor_network, action, observation, self.contraction, **self.diffusion_options)
+                self.actor_network, action, observation, self.contraction, self._contraction_clock,
+                **self.diffusion_options)
         num_samples = loss_diff.numel()
         loss_diff = self._reduce_loss(loss_diff, tensordict)
         if self.reduction == "sum":

@@ -26,7 +26,7 @@ from torchrl.objectives.value import ValueEstimatorBase
 
 from ..contraction.config import ContractionConfig
 from ..diffusion.training_times import diffusion_options
-from .common import _check_finite, contraction_loss, diffusion_loss
+from .common import ContractionClock, _check_finite, contraction_loss, diffusion_loss
 
 __all__ = ["EDPLoss"]
 
@@ -209,6 +209,7 @@ class EDPLoss(LossModule):
             raise ValueError(f"qvalue_network takes actions of size {q_action_dim} but the actor's actions have "
                              f"shape {actor_network.action_shape} (size {actor_network.action_numel})")
         self.contraction = ContractionConfig.coerce(contraction)
+        self._contraction_clock = ContractionClock()  # contraction.every > 1: which calls compute the term
         self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self._set_deprecated_ctor_keys(priority=priority_key)
         self.use_prioritized_weights = use_prioritized_weights
@@ -397,7 +398,8 @@ class EDPLoss(LossModule):
                 with set_exploration_type(ExplorationType.RANDOM):
                     a0 = actor.sample(observation)
                 contraction_inputs = (flat, noise, t)
-            loss_contr, lam_mean, violation = contraction_loss(actor, self.contraction, *contraction_inputs, cond)
+            loss_contr, lam_mean, violation = contraction_loss(actor, self.contraction, *contraction_inputs, cond,
+                                                                self._contraction_clock)
         a0 = a0.reshape(*loss_diff.shape, *actor.action_shape)
         q = self._q_values(tensordict, a0, self._cached_detach_qvalue_network_params)
         q1, q2 = q[0], q[min(1, self.num_qvalue_nets - 1)]

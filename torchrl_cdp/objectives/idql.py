@@ -19,7 +19,7 @@ from torchrl.objectives.utils import ValueEstimators
 
 from ..contraction.config import ContractionConfig
 from ..diffusion.training_times import diffusion_options
-from .common import _check_finite, behaviour_cloning_terms
+from .common import ContractionClock, _check_finite, behaviour_cloning_terms
 
 __all__ = ["IDQLLoss"]
 
@@ -174,6 +174,7 @@ class IDQLLoss(IQLLoss):
                          loss_function=loss_function, expectile=float(expectile), separate_losses=separate_losses,
                          reduction=reduction, deactivate_vmap=deactivate_vmap, scalar_output_mode="exclude")
         self.contraction = contraction
+        self._contraction_clock = ContractionClock()  # contraction.every > 1: which calls compute the term
         self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         del self.temperature  # IQL's advantage-weighting temperature: IDQL's actor loss has none
 
@@ -243,7 +244,8 @@ class IDQLLoss(IQLLoss):
         action = tensordict.get(self.tensor_keys.action)
         with self.actor_network_params.to_module(actor):
             loss_diff, loss_contr, lam_mean, violation = behaviour_cloning_terms(
-                actor, action, actor.read_observation(tensordict), self.contraction, **self.diffusion_options)
+                actor, action, actor.read_observation(tensordict), self.contraction, self._contraction_clock,
+                **self.diffusion_options)
         # the contraction term is one number per batch (possibly on a sub-batch): spread over the samples
         loss_actor = self._reduce_loss(loss_diff + loss_contr, tensordict=tensordict)
         with torch.no_grad():

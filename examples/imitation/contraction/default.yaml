@@ -9,3 +9,5 @@ time_fraction: 1.0        # every diffusion time (the authors' imitation setting
 batch_size: 64            # penalise this many samples per batch (cost control on CPU); null: all (the paper)
 estimator: auto           # auto (exact Jacobians up to 16 action dims, else matrix-free), exact or matrix_free
 num_probes: 1             # Hutchinson probes of the matrix-free Frobenius estimators
+every: 1                  # amortise: the term on one training step in this many, weighted by it (lazy
+                          # regularisation; docs/benchmarks.md: its cost); 1: every step (the paper)

@@ -9,3 +9,5 @@ time_fraction: 0.1        # the late 10% of diffusion time (the authors' offline
 batch_size: null          # penalise only this many samples per batch (cost control); null: all
 estimator: auto           # auto (exact Jacobians up to 16 action dims, else matrix-free), exact or matrix_free
 num_probes: 1             # Hutchinson probes of the matrix-free Frobenius estimators
+every: 1                  # amortise: the term on one training step in this many, weighted by it (lazy
+                          # regularisation; docs/benchmarks.md: its cost); 1: every step (the paper)
