@@ -75,8 +75,14 @@ def _contraction_kwargs(loss_cls, settings: dict) -> dict:
     return {_OLD_CONTRACTION_KWARGS[k]: v for k, v in settings.items()}
 
 
-def project_edp(contraction: bool, seed: int = 0):
-    """The update of ``examples/offline_rl/edp_cdp.py`` (EDP, or CDP with the default term)."""
+#: the samples the authors' CDP iteration penalises on average: those of its batch whose time falls in the late 10%
+#: (``scripts/cdp_rl.py``: ``low_t_mask = t < 0.1 T``), where the project maps every sample's time into that window
+AUTHORS_PENALISED = round(0.1 * HOPPER["batch"])
+
+
+def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None):
+    """The update of ``examples/offline_rl/edp_cdp.py`` (EDP, or CDP with the default term; ``batch_size``: the
+    term on that many samples only)."""
     import torch
     from tensordict import TensorDict
     from torchrl.objectives import group_optimizers
@@ -94,6 +100,8 @@ def project_edp(contraction: bool, seed: int = 0):
     actor = ContractiveDiffusionActor(a, o, num_steps=15, prediction="sample", action_low=-1.0, action_high=1.0,
                                       denoiser_kwargs=dict(hidden_dim=256))
     settings = dict(coef=0.1 if contraction else 0.0, time_fraction=0.1)
+    if batch_size is not None:
+        settings["batch_size"] = batch_size
     loss = EDPLoss(actor, make_qvalue_network(o, a, hidden_dim=256), eta=1.0,
                    **_contraction_kwargs(EDPLoss, settings))
     loss.make_value_estimator(gamma=0.99)
@@ -113,8 +121,10 @@ def project_edp(contraction: bool, seed: int = 0):
     return fn
 
 
-def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "residual_mlp", seed: int = 0):
-    """``DBCLoss`` forward, backward, fused Adam (``contraction``: ContractionConfig fields, or None)."""
+def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "residual_mlp", seed: int = 0,
+                cycle: int | None = None):
+    """``DBCLoss`` forward, backward, fused Adam (``contraction``: ContractionConfig fields, or None); ``cycle``
+    steps per call (default: the term's ``every``), reported per step."""
     import math
 
     import torch
@@ -142,7 +152,7 @@ def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "re
 
     # an amortised term (``every = k``) is computed on one step in k: one call runs a whole cycle of k steps,
     # and the worker reports its time per step
-    every = (contraction or {}).get("every", 1)
+    every = cycle or (contraction or {}).get("every", 1)
     if every == 1:
         return step
 
@@ -182,6 +192,8 @@ def floor_cases() -> dict:
     return {
         "edp": lambda: raw_floor.edp_iteration(o, a, b),
         "cdp": lambda: raw_floor.edp_iteration(o, a, b, contraction=edp_contraction),
+        "cdp_26": lambda: raw_floor.edp_iteration(o, a, b, contraction=edp_contraction.replace(
+            batch_size=AUTHORS_PENALISED)),
         "dbc": lambda: raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"]),
         "dbc_contraction": lambda: raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"],
                                                       contraction=dbc_contraction),
@@ -194,6 +206,7 @@ def project_cases() -> dict:
     return {
         "edp": lambda: project_edp(False),
         "cdp": lambda: project_edp(True),
+        "cdp_26": lambda: project_edp(True, batch_size=AUTHORS_PENALISED),
         "dbc": lambda: project_dbc(None),
         "dbc_contraction": lambda: project_dbc(dict(coef=1.0)),
         "sample_1": lambda: project_sample(1, None),
@@ -211,9 +224,9 @@ CONTRACTION_SETTINGS = {
     "matrix_free, 1 power iteration": dict(estimator="matrix_free", num_power_iterations=1),
     "matrix_free, 1 power iteration, batch 32": dict(estimator="matrix_free", num_power_iterations=1, batch_size=32),
     "matrix_free, 1 power iteration, batch 16": dict(estimator="matrix_free", num_power_iterations=1, batch_size=16),
-    "every 4 (per step, over a cycle of 4)": dict(every=4),
-    "every 16 (per step, over a cycle of 16)": dict(every=16),
-    "batch 32, every 4 (per step)": dict(batch_size=32, every=4),
+    "every 4": dict(every=4),
+    "every 16": dict(every=16),
+    "batch 32, every 4": dict(batch_size=32, every=4),
     "step_map (the default before frobenius_x0)": dict(type="step_map"),
     "chain, batch 16": dict(type="chain", batch_size=16),
     "end_to_end, batch 8, 1 power iteration": dict(type="end_to_end", batch_size=8, num_power_iterations=1),
@@ -224,10 +237,22 @@ CONTRACTION_SIZES = {
 }
 
 
+#: an amortised setting (``every = k``) is timed over cycles of k consecutive steps, per step, against the base
+#: step timed the same way (consecutive steps run faster than one step between other cases: warm caches)
+CYCLES = sorted({s["every"] for s in CONTRACTION_SETTINGS.values() if s.get("every", 1) > 1})
+
+
+def _base_name(size_name: str, every: int = 1) -> str:
+    return f"{size_name}: base" if every == 1 else f"{size_name}: base, per step over {every} steps"
+
+
 def contraction_cases() -> dict:
     cases = {}
     for size_name, (size, denoiser) in CONTRACTION_SIZES.items():
         cases[f"{size_name}: base"] = lambda size=size, denoiser=denoiser: project_dbc(None, size, denoiser)
+        for k in CYCLES:
+            cases[_base_name(size_name, k)] = lambda size=size, denoiser=denoiser, k=k: project_dbc(
+                None, size, denoiser, cycle=k)
         for name, kwargs in CONTRACTION_SETTINGS.items():
             cases[f"{size_name}: {name}"] = lambda kwargs=kwargs, size=size, denoiser=denoiser: project_dbc(
                 dict(coef=1.0, **kwargs), size, denoiser)
@@ -361,6 +386,11 @@ def checks_main(times: dict) -> dict:
               TARGETS["authors_over_project_iteration"], True)
         check(f"project/floor {case}", _ratio(times, ("project", case), ("floor", case)),
               TARGETS["project_over_floor_iteration"], False)
+    # the same Jacobian work as the authors' CDP: the term on their expected number of penalised samples
+    check("authors cdp/project cdp_26", _ratio(times, ("authors", "cdp"), ("project", "cdp_26")),
+          TARGETS["authors_over_project_iteration"], True)
+    check("project/floor cdp_26", _ratio(times, ("project", "cdp_26"), ("floor", "cdp_26")),
+          TARGETS["project_over_floor_iteration"], False)
     for case in ("sample_1", "sample_10x100"):
         check(f"authors/project {case}", _ratio(times, ("authors", case), ("project", case)),
               TARGETS["authors_over_project_sampling"], True)
@@ -375,11 +405,11 @@ def checks_main(times: dict) -> dict:
 def checks_contraction(times: dict) -> dict:
     out = {}
     for size_name in CONTRACTION_SIZES:
-        base = ("contraction", f"{size_name}: base")
-        for name in CONTRACTION_SETTINGS:
-            value = _ratio(times, ("contraction", f"{size_name}: {name}"), base)
+        for name, setting in CONTRACTION_SETTINGS.items():
+            base = _base_name(size_name, setting.get("every", 1))
+            value = _ratio(times, ("contraction", f"{size_name}: {name}"), ("contraction", base))
             if value is not None:
-                out[f"{size_name}: {name} / base"] = {"value": value, "target": TARGETS["contraction_over_base"],
+                out[f"{size_name}: {name} / {base.split(': ', 1)[1]}"] = {"value": value, "target": TARGETS["contraction_over_base"],
                                                      "met": value <= TARGETS["contraction_over_base"]}
     return out
 

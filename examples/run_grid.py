@@ -15,7 +15,7 @@ GRID is one of :data:`GRIDS`:
 - ``offline baselines``: every row of the paper's Table 1 (BC, IQL, DQL, EDP, IDQL, CDP) on the same datasets,
   full data, 3 seeds; then ``examples/paper_tables.py offline``.
 - ``imitation results``: DBC against CDP on scripted Lift demos (50) with all demos, 10% and noisy actions,
-  3 seeds, evaluated once at the end (20 episodes); ``--tasks can`` for PickPlaceCan.
+  3 seeds, evaluated half way and at the end (20 episodes); ``--tasks can`` for PickPlaceCan.
 - ``imitation baselines``: the rows of the paper's Table 2 (BC-GMM, DP-DiT, DP-Unet, DBC-DiT, CDP-DiT, CDP-Unet)
   on scripted Lift and PickPlaceCan demos, full data, 3 seeds; then ``examples/paper_tables.py imitation``.
 
@@ -70,7 +70,7 @@ GRIDS = {
     ("offline", "baselines"): Grid(("bc", "iql", "dql", "edp", "idql", "cdp"), ("full",), ("logger.eval_iter=3000",),
                                    "paper"),
     ("imitation", "results"): Grid(("dbc", "cdp"), ("full", "data10", "noisy"),
-                                   ("logger.eval_iter=2500", "logger.eval_episodes=20"), "aggregate", ("lift",)),
+                                   ("logger.eval_iter=1250", "logger.eval_episodes=20"), "aggregate", ("lift",)),
     ("imitation", "baselines"): Grid(("bc_gmm", "dp_dit", "dp_unet", "dbc_dit", "cdp_dit", "cdp_unet"), ("full",),
                                      ("logger.eval_iter=2500", "logger.eval_episodes=20"), "paper", ("lift", "can")),
 }

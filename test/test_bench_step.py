@@ -44,3 +44,15 @@ def test_bench_step_times_the_authors_code():
     result = _load().main(["--threads", "1", "--warmup", "0", "--repeats", "1", "--cases", "sample_1", "--no-floor"])
     checks = result["runs"][0]["checks"]
     assert math.isfinite(checks["authors/project sample_1"]["value"])
+
+
+def test_an_amortised_setting_is_timed_per_step_against_the_base_over_the_same_cycle(tmp_path):
+    bench = _load()
+    assert bench.CYCLES == [4, 16]
+    result = bench.main(["--section", "contraction", "--threads", "1", "--warmup", "0", "--repeats", "1", "--cases",
+                         "d4rl: base, per step over 4 steps", "d4rl: every 4", "--out", str(tmp_path / "c.json")])
+    (run,) = result["runs"]
+    rows = {r["case"]: r for r in run["rows"]}
+    assert set(rows) == {"d4rl: base, per step over 4 steps", "d4rl: every 4"}
+    check = run["checks"]["d4rl: every 4 / base, per step over 4 steps"]
+    assert math.isfinite(check["value"]) and check["value"] > 0

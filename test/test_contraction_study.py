@@ -74,5 +74,7 @@ def test_variant_labels_name_every_non_default_setting(study):
     assert study.label("frobenius_x0") == "frobenius_x0"
     assert study.label("frobenius_x0", every=8) == "frobenius_x0/e8"
     assert study.label("end_to_end", batch=8, power_iterations=1, every=4) == "end_to_end/b8/p1/e4"
-    assert study.label("frobenius_x0", batch=8) == "frobenius_x0"  # the sub-batch is chain's and end_to_end's only
+    assert study.label("frobenius_x0", batch=8) == "frobenius_x0"  # --batch is chain's and end_to_end's
+    assert study.label("frobenius_x0", subbatch=64) == "frobenius_x0/n64"  # --subbatch the other types'
+    assert study.label("chain", subbatch=64) == "chain"
     assert study.run_key(4, "frobenius_x0", 10.0, 1, 3000, every=16) == "m4/frobenius_x0/e16/10/s1/3000"

@@ -60,6 +60,8 @@ def parse_args(argv=None):
                    help="trajectories penalised per step by chain and end_to_end (reported as TYPE/bN when not 32)")
     p.add_argument("--power-iterations", type=int, default=3,
                    help="power iterations of the spectral-norm penalties (reported as TYPE/pN when not 3)")
+    p.add_argument("--subbatch", type=int, default=None,
+                   help="penalise only this many samples per step (the other types; reported as TYPE/nN)")
     p.add_argument("--every", type=int, default=1,
                    help="amortised term: on one step in this many, weighted by it (reported as TYPE/eN when not 1)")
     p.add_argument("--swap-samples", type=int, default=256, help="samples per state in the solver-swap evaluation")
@@ -72,37 +74,45 @@ def parse_args(argv=None):
     if unknown:
         p.error(f"unknown contraction types {unknown}; expected some of {known}")
     if (args.steps < 1 or args.jobs < 1 or args.batch < 1 or args.power_iterations < 1 or args.every < 1
+            or (args.subbatch is not None and args.subbatch < 1)
             or args.swap_samples < 2
             or any(m < 1 for m in args.modes)):
-        p.error("--steps, --jobs, --batch, --power-iterations, --every, --modes must be >= 1, --swap-samples >= 2")
+        p.error("--steps, --jobs, --batch, --subbatch, --power-iterations, --every, --modes must be >= 1, "
+                "--swap-samples >= 2")
     if any(c <= 0 for c in args.coefs):
         p.error("every gamma in --coefs must be > 0 (plain DBC, gamma 0, always runs)")
     return args
 
 
-def label(typ, threshold=ToyRunConfig.contraction_threshold, batch=CHAIN_BATCH, power_iterations=3, every=1):
+def label(typ, threshold=ToyRunConfig.contraction_threshold, batch=CHAIN_BATCH, power_iterations=3, every=1,
+          subbatch=None):
     """The variant's name in the results: the type, with ``@beta`` when beta is not the default, ``/bN``
-    when chain's or end_to_end's sub-batch is not 32, ``/pN`` when the power iterations are not 3, ``/eN``
-    when the term is amortised over N steps."""
+    when chain's or end_to_end's sub-batch is not 32, ``/nN`` when another type penalises N samples per step
+    (not the whole batch), ``/pN`` when the power iterations are not 3, ``/eN`` when the term is amortised
+    over N steps."""
     if typ == "none":
         return typ
     name = typ if threshold == ToyRunConfig.contraction_threshold else f"{typ}@{threshold:g}"
     if typ in TRAJECTORY_TYPES and batch != CHAIN_BATCH:
         name += f"/b{batch}"
+    if typ not in TRAJECTORY_TYPES and subbatch is not None:
+        name += f"/n{subbatch}"
     name = name if power_iterations == 3 else f"{name}/p{power_iterations}"
     return name if every == 1 else f"{name}/e{every}"
 
 
 def run_key(modes, typ, coef, seed, steps, threshold=ToyRunConfig.contraction_threshold, batch=CHAIN_BATCH,
-            power_iterations=3, every=1):
-    return f"m{modes}/{label(typ, threshold, batch, power_iterations, every)}/{coef:g}/s{seed}/{steps}"
+            power_iterations=3, every=1, subbatch=None):
+    return f"m{modes}/{label(typ, threshold, batch, power_iterations, every, subbatch)}/{coef:g}/s{seed}/{steps}"
 
 
 def one_run(modes, typ, coef, seed, steps, swap_samples, threshold=ToyRunConfig.contraction_threshold,
-            batch=CHAIN_BATCH, power_iterations=3, every=1):
+            batch=CHAIN_BATCH, power_iterations=3, every=1, subbatch=None):
     torch.set_num_threads(1)
     start = time.time()
-    batch = batch if typ in TRAJECTORY_TYPES else None
+    subbatch = None if typ in TRAJECTORY_TYPES else subbatch
+    names = (threshold, batch, power_iterations, every, subbatch)
+    batch = batch if typ in TRAJECTORY_TYPES else subbatch
     cfg = ToyRunConfig(contraction_type=typ if coef > 0 else "step_map", contraction_coef=coef, seed=seed,
                        steps=steps, contraction_batch_size=batch, contraction_threshold=threshold,
                        contraction_power_iterations=power_iterations, contraction_every=every,
@@ -110,8 +120,7 @@ def one_run(modes, typ, coef, seed, steps, swap_samples, threshold=ToyRunConfig.
     result = train_toy(cfg)
     swap = evaluate_solver_swap(
         result.actor, lambda actor: evaluate_toy(actor, cfg.mixture, cfg.eval_states, swap_samples))
-    return {"key": run_key(modes, typ, coef, seed, steps, threshold, batch or CHAIN_BATCH, power_iterations, every),
-            "modes": modes, "type": label(typ, threshold, batch or CHAIN_BATCH, power_iterations, every),
+    return {"key": run_key(modes, typ, coef, seed, steps, *names), "modes": modes, "type": label(typ, *names),
             "coef": coef, "seed": seed, "steps": steps, "contraction_batch_size": batch, "threshold": threshold,
             "power_iterations": power_iterations, "every": every, "wall_s": round(time.time() - start, 1),
             **{k: float(v) for k, v in result.metrics.items()}, "solver_swap": swap}
@@ -137,7 +146,7 @@ def run_grid(args):
             todo.append((modes, "none", 0.0, seed))
             todo += [(modes, t, c, seed) for t in args.types for c in args.coefs]
     # plain DBC has no beta: one run per task and seed whatever --threshold says
-    opts = (args.threshold, args.batch, args.power_iterations, args.every)
+    opts = (args.threshold, args.batch, args.power_iterations, args.every, args.subbatch)
     todo = [r for r in todo if run_key(*r, args.steps, *opts) not in done]
     print(f"{len(todo)} runs to do ({len(done)} already in {path})", flush=True)
     from tqdm.auto import tqdm
