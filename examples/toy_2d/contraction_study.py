@@ -233,7 +233,8 @@ def report(args):
         lines.append("")
     best, ranked = choose(verdicts, modes)
     lines.append(f"Selection rule: {'`%s` at gamma %g contracts on every task' % best if best else 'no variant contracts on every task'}"
-                 f"; by mean sensitivity ratio: " + ", ".join(f"`{t}` {c:g}" for t, c in ranked[:5]) + ".")
+                 "; all variants with both tasks, by mean sensitivity ratio: "
+                 + ", ".join(f"`{t}` {c:g}" for t, c in ranked[:5]) + ".")
     lines += ["", "### Solver swap (distance to the true distribution, mean over seeds)", ""]
     settings = [f"{s} {n}" for s, n in SOLVER_SWAP_GRID]
     lines += ["| task | penalty | gamma | " + " | ".join(settings) + " |", "|---|---|---|" + "---|" * len(settings)]
