@@ -190,7 +190,8 @@ def plot_curves(records: list[dict], path: Path) -> None:
     score = next((n for n in CURVES[:2] if any(n in r["curves"] for r in records)), None)
     names = [n for n in (score, "train/loss_diffusion") if n is not None]
     fig, axes = plt.subplots(1, len(names), figsize=(7 * len(names), 4.6), squeeze=False)
-    for key in sorted(groups, key=_order):
+    colours = plt.get_cmap("tab20").colors
+    for i, key in enumerate(sorted(groups, key=_order)):  # one colour per group in every panel
         label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, key))
         style = "--" if float(key[coef_index]) == 0 else "-"
         for ax, name in zip(axes[0], names):
@@ -198,15 +199,18 @@ def plot_curves(records: list[dict], path: Path) -> None:
             if curve is None:
                 continue
             steps, mean, std, n = curve
-            line, = ax.plot(steps, mean, style, marker="o" if name.startswith("eval/") else None, ms=3,
-                            label=f"{label} (n={n})")
-            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+            colour = colours[i % len(colours)]
+            ax.plot(steps, mean, style, color=colour, marker="o" if name.startswith("eval/") else None, ms=3,
+                    label=f"{label} (n={n})")
+            ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.15)
     for ax, name in zip(axes[0], names):
         ax.set(xlabel="gradient step", ylabel=name, title=f"{name}: mean ± std over seeds")
         if name.startswith("train/"):
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=6)
+    for ax in axes[0]:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=90)
