@@ -134,6 +134,11 @@ def plot(records: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     group_keys, groups = group_records(records)
+    if "algo.name" in group_keys:  # EDP against CDP: the row's name follows its gamma, the bars' colour says it
+        name_index, coef_index = group_keys.index("algo.name"), group_keys.index("contraction.coef")
+        if all(len({k[coef_index] for k in groups if k[name_index] == n}) == 1 for n in {k[name_index] for k in groups}):
+            group_keys = [k for i, k in enumerate(group_keys) if i != name_index]
+            groups = {k[:name_index] + k[name_index + 1:]: v for k, v in groups.items()}
     coef_index = group_keys.index("contraction.coef")
     coefs = sorted({key[coef_index] for key in groups})
     settings = sorted({key[:coef_index] + key[coef_index + 1:] for key in groups}, key=_order)
@@ -179,7 +184,8 @@ def _mean_curve(members: list[dict], name: str):
 
 def plot_curves(records: list[dict], path: Path) -> None:
     """Convergence: per group, the mean ± std over seeds of the score at each evaluation and of the diffusion
-    loss per log interval against the gradient step (one line per group, dashed for contraction.coef 0)."""
+    loss per log interval against the gradient step; one column per dataset, one line per group (dashed for
+    contraction.coef 0, one colour per group in both rows)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -189,28 +195,32 @@ def plot_curves(records: list[dict], path: Path) -> None:
     coef_index = group_keys.index("contraction.coef")
     score = next((n for n in CURVES[:2] if any(n in r["curves"] for r in records)), None)
     names = [n for n in (score, "train/loss_diffusion") if n is not None]
-    fig, axes = plt.subplots(1, len(names), figsize=(7 * len(names), 4.6), squeeze=False)
+    datasets = sorted({key[0] for key in groups}, key=str)
+    fig, axes = plt.subplots(len(names), len(datasets), figsize=(6.5 * len(datasets), 3.8 * len(names)),
+                             squeeze=False)
     colours = plt.get_cmap("tab20").colors
-    for i, key in enumerate(sorted(groups, key=_order)):  # one colour per group in every panel
-        label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys, key))
+    for i, key in enumerate(sorted(groups, key=_order)):
+        label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(group_keys[1:], key[1:]))
         style = "--" if float(key[coef_index]) == 0 else "-"
-        for ax, name in zip(axes[0], names):
+        column = datasets.index(key[0])
+        for row, name in enumerate(names):
             curve = _mean_curve(groups[key], name)
             if curve is None:
                 continue
             steps, mean, std, n = curve
-            colour = colours[i % len(colours)]
+            colour, ax = colours[i % len(colours)], axes[row][column]
             ax.plot(steps, mean, style, color=colour, marker="o" if name.startswith("eval/") else None, ms=3,
                     label=f"{label} (n={n})")
             ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.15)
-    for ax, name in zip(axes[0], names):
-        ax.set(xlabel="gradient step", ylabel=name, title=f"{name}: mean ± std over seeds")
-        if name.startswith("train/"):
-            ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-    for ax in axes[0]:
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6)
+    for row, name in enumerate(names):
+        for column, dataset in enumerate(datasets):
+            ax = axes[row][column]
+            ax.set(xlabel="gradient step", ylabel=name, title=f"{dataset}: {name} (mean ± std over seeds)")
+            if name.startswith("train/"):
+                ax.set_yscale("log")
+            ax.grid(alpha=0.3)
+            if row == 0 and ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=6)
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=90)
