@@ -203,14 +203,11 @@ def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise
     clock says so, weighted by ``k * coef``; the other calls return 0 and the last computed statistics (NaN
     before the first).
     """
-    if not config.enabled:
+    skipped = clock is not None and config.enabled and not clock.due(config)
+    if not config.enabled or skipped:
         nan = torch.full((), float("nan"), device=flat.device)
-        return torch.zeros((), device=flat.device, dtype=flat.dtype), nan, nan
-    if clock is not None and not clock.due(config):
-        if clock.last is None:
-            nan = torch.full((), float("nan"), device=flat.device)
-            return torch.zeros((), device=flat.device, dtype=flat.dtype), nan, nan
-        return torch.zeros((), device=flat.device, dtype=flat.dtype), *clock.last
+        stats = clock.last if skipped and clock.last is not None else (nan, nan)
+        return torch.zeros((), device=flat.device, dtype=flat.dtype), *stats
     penalty, lam = contraction_term(actor, flat, noise, t, cond, config)
     stats = (lam.detach().mean(), penalty.detach().mean())
     if clock is not None:
