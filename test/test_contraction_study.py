@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -16,6 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 def study():
     spec = importlib.util.spec_from_file_location("contraction_study", REPO / "examples/toy_2d/contraction_study.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclass looks its module up
     spec.loader.exec_module(mod)
     return mod
 
@@ -71,10 +73,14 @@ def test_study_rejects_bad_arguments(study, tmp_path):
 
 
 def test_variant_labels_name_every_non_default_setting(study):
-    assert study.label("frobenius_x0") == "frobenius_x0"
-    assert study.label("frobenius_x0", every=8) == "frobenius_x0/e8"
-    assert study.label("end_to_end", batch=8, power_iterations=1, every=4) == "end_to_end/b8/p1/e4"
-    assert study.label("frobenius_x0", batch=8) == "frobenius_x0"  # --batch is chain's and end_to_end's
-    assert study.label("frobenius_x0", subbatch=64) == "frobenius_x0/n64"  # --subbatch the other types'
-    assert study.label("chain", subbatch=64) == "chain"
-    assert study.run_key(4, "frobenius_x0", 10.0, 1, 3000, every=16) == "m4/frobenius_x0/e16/10/s1/3000"
+    V = study.Variant
+    assert V().label("frobenius_x0") == "frobenius_x0" and V(every=8).label("none") == "none"
+    assert V(every=8).label("frobenius_x0") == "frobenius_x0/e8"
+    assert V(batch=8, power_iterations=1, every=4).label("end_to_end") == "end_to_end/b8/p1/e4"
+    assert V(batch=8).label("frobenius_x0") == "frobenius_x0"  # --batch is chain's and end_to_end's
+    assert V(subbatch=64).label("frobenius_x0") == "frobenius_x0/n64"  # --subbatch the other types'
+    assert V(subbatch=64).label("chain") == "chain" and V(threshold=0.3).label("step_map") == "step_map@0.3"
+    assert V(subbatch=64).batch_size("chain") == 32 and V(subbatch=64).batch_size("eigen") == 64
+    assert V(every=16).run_key(4, "frobenius_x0", 10.0, 1, 3000) == "m4/frobenius_x0/e16/10/s1/3000"
+    args = study.parse_args(["--every", "4", "--subbatch", "64", "--out", "x"])
+    assert V.from_args(args) == V(every=4, subbatch=64)

@@ -32,6 +32,7 @@ import math
 import time
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -84,46 +85,63 @@ def parse_args(argv=None):
     return args
 
 
-def label(typ, threshold=ToyRunConfig.contraction_threshold, batch=CHAIN_BATCH, power_iterations=3, every=1,
-          subbatch=None):
-    """The variant's name in the results: the type, with ``@beta`` when beta is not the default, ``/bN``
-    when chain's or end_to_end's sub-batch is not 32, ``/nN`` when another type penalises N samples per step
-    (not the whole batch), ``/pN`` when the power iterations are not 3, ``/eN`` when the term is amortised
-    over N steps."""
-    if typ == "none":
-        return typ
-    name = typ if threshold == ToyRunConfig.contraction_threshold else f"{typ}@{threshold:g}"
-    if typ in TRAJECTORY_TYPES and batch != CHAIN_BATCH:
-        name += f"/b{batch}"
-    if typ not in TRAJECTORY_TYPES and subbatch is not None:
-        name += f"/n{subbatch}"
-    name = name if power_iterations == 3 else f"{name}/p{power_iterations}"
-    return name if every == 1 else f"{name}/e{every}"
+@dataclass(frozen=True)
+class Variant:
+    """The penalty's settings other than its type and gamma, the same for every run of one study call.
+
+    ``batch`` is the trajectories that ``chain`` and ``end_to_end`` penalise per step, ``subbatch`` the samples
+    the other types penalise (None: the whole batch); ``every`` amortises the term over that many steps.
+    """
+
+    threshold: float = ToyRunConfig.contraction_threshold
+    batch: int = CHAIN_BATCH
+    power_iterations: int = 3
+    every: int = 1
+    subbatch: int | None = None
+
+    @classmethod
+    def from_args(cls, args) -> Variant:
+        return cls(args.threshold, args.batch, args.power_iterations, args.every, args.subbatch)
+
+    def batch_size(self, typ: str) -> int | None:
+        """Samples (or trajectories) penalised per step by ``typ``."""
+        return self.batch if typ in TRAJECTORY_TYPES else self.subbatch
+
+    def label(self, typ: str) -> str:
+        """The variant's name in the results: the type, with ``@beta`` when beta is not the default, ``/bN``
+        when chain's or end_to_end's sub-batch is not 32, ``/nN`` when another type penalises N samples per
+        step (not the whole batch), ``/pN`` when the power iterations are not 3, ``/eN`` when the term is
+        amortised over N steps."""
+        if typ == "none":
+            return typ
+        name = typ if self.threshold == ToyRunConfig.contraction_threshold else f"{typ}@{self.threshold:g}"
+        if typ in TRAJECTORY_TYPES and self.batch != CHAIN_BATCH:
+            name += f"/b{self.batch}"
+        if typ not in TRAJECTORY_TYPES and self.subbatch is not None:
+            name += f"/n{self.subbatch}"
+        name = name if self.power_iterations == 3 else f"{name}/p{self.power_iterations}"
+        return name if self.every == 1 else f"{name}/e{self.every}"
+
+    def run_key(self, modes: int, typ: str, coef: float, seed: int, steps: int) -> str:
+        return f"m{modes}/{self.label(typ)}/{coef:g}/s{seed}/{steps}"
 
 
-def run_key(modes, typ, coef, seed, steps, threshold=ToyRunConfig.contraction_threshold, batch=CHAIN_BATCH,
-            power_iterations=3, every=1, subbatch=None):
-    return f"m{modes}/{label(typ, threshold, batch, power_iterations, every, subbatch)}/{coef:g}/s{seed}/{steps}"
-
-
-def one_run(modes, typ, coef, seed, steps, swap_samples, threshold=ToyRunConfig.contraction_threshold,
-            batch=CHAIN_BATCH, power_iterations=3, every=1, subbatch=None):
+def one_run(modes, typ, coef, seed, steps, swap_samples, variant: Variant = Variant()):
     torch.set_num_threads(1)
     start = time.time()
-    subbatch = None if typ in TRAJECTORY_TYPES else subbatch
-    names = (threshold, batch, power_iterations, every, subbatch)
-    batch = batch if typ in TRAJECTORY_TYPES else subbatch
+    batch = variant.batch_size(typ)
     cfg = ToyRunConfig(contraction_type=typ if coef > 0 else "step_map", contraction_coef=coef, seed=seed,
-                       steps=steps, contraction_batch_size=batch, contraction_threshold=threshold,
-                       contraction_power_iterations=power_iterations, contraction_every=every,
+                       steps=steps, contraction_batch_size=batch, contraction_threshold=variant.threshold,
+                       contraction_power_iterations=variant.power_iterations, contraction_every=variant.every,
                        mixture=ToyMixture(num_modes=modes))
     result = train_toy(cfg)
     swap = evaluate_solver_swap(
         result.actor, lambda actor: evaluate_toy(actor, cfg.mixture, cfg.eval_states, swap_samples))
-    return {"key": run_key(modes, typ, coef, seed, steps, *names), "modes": modes, "type": label(typ, *names),
-            "coef": coef, "seed": seed, "steps": steps, "contraction_batch_size": batch, "threshold": threshold,
-            "power_iterations": power_iterations, "every": every, "wall_s": round(time.time() - start, 1),
-            **{k: float(v) for k, v in result.metrics.items()}, "solver_swap": swap}
+    return {"key": variant.run_key(modes, typ, coef, seed, steps), "modes": modes, "type": variant.label(typ),
+            "coef": coef, "seed": seed, "steps": steps, "contraction_batch_size": batch,
+            "threshold": variant.threshold, "power_iterations": variant.power_iterations, "every": variant.every,
+            "wall_s": round(time.time() - start, 1), **{k: float(v) for k, v in result.metrics.items()},
+            "solver_swap": swap}
 
 
 def load(path):
@@ -146,17 +164,17 @@ def run_grid(args):
             todo.append((modes, "none", 0.0, seed))
             todo += [(modes, t, c, seed) for t in args.types for c in args.coefs]
     # plain DBC has no beta: one run per task and seed whatever --threshold says
-    opts = (args.threshold, args.batch, args.power_iterations, args.every, args.subbatch)
-    todo = [r for r in todo if run_key(*r, args.steps, *opts) not in done]
+    variant = Variant.from_args(args)
+    todo = [r for r in todo if variant.run_key(*r, args.steps) not in done]
     print(f"{len(todo)} runs to do ({len(done)} already in {path})", flush=True)
     from tqdm.auto import tqdm
 
     def results():
         if args.jobs == 1:  # in this process
-            yield from (one_run(*r, args.steps, args.swap_samples, *opts) for r in todo)
+            yield from (one_run(*r, args.steps, args.swap_samples, variant) for r in todo)
             return
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            futures = [pool.submit(one_run, *r, args.steps, args.swap_samples, *opts) for r in todo]
+            futures = [pool.submit(one_run, *r, args.steps, args.swap_samples, variant) for r in todo]
             yield from (fut.result() for fut in as_completed(futures))
 
     with open(path, "a") as f:
