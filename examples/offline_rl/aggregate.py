@@ -112,13 +112,23 @@ def table(records: list[dict], last: int) -> str:
     return caption + "\n\n" + "\n".join(lines) + "\n"
 
 
-def group_records(records: list[dict]) -> tuple[list[str], dict[tuple, list[dict]]]:
-    """The grouping of :func:`table`: the keys that split groups, and the runs of each group."""
+def group_records(records: list[dict], drop_followers: bool = False) -> tuple[list[str], dict[tuple, list[dict]]]:
+    """The grouping of :func:`table`: the keys that split groups, and the runs of each group.
+
+    ``drop_followers``: leave out a key whose value follows ``contraction.coef`` (one value per gamma, e.g.
+    ``algo.name`` when EDP runs at gamma 0 and CDP at 0.1): it splits no group that gamma does not split.
+    """
     keys = sorted({key for r in records for key in r["config"]})
     varying = [key for key in keys
                if len({repr(r["config"].get(key)) for r in records}) > 1
                and not any(key == k or (k.endswith(".") and key.startswith(k)) for k in IGNORED)]
     always = ["dataset", "contraction.coef"]
+    if drop_followers:
+        def follows_coef(key):
+            seen = {}
+            return all(seen.setdefault(r["config"]["contraction.coef"], repr(r["config"].get(key)))
+                       == repr(r["config"].get(key)) for r in records)
+        varying = [k for k in varying if not follows_coef(k)]
     group_keys = always + [k for k in varying if k not in always]
     groups: dict[tuple, list[dict]] = {}
     for record in records:
@@ -133,12 +143,7 @@ def plot(records: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    group_keys, groups = group_records(records)
-    if "algo.name" in group_keys:  # EDP against CDP: the row's name follows its gamma, the bars' colour says it
-        name_index, coef_index = group_keys.index("algo.name"), group_keys.index("contraction.coef")
-        if all(len({k[coef_index] for k in groups if k[name_index] == n}) == 1 for n in {k[name_index] for k in groups}):
-            group_keys = [k for i, k in enumerate(group_keys) if i != name_index]
-            groups = {k[:name_index] + k[name_index + 1:]: v for k, v in groups.items()}
+    group_keys, groups = group_records(records, drop_followers=True)  # the bars' colour says the gamma
     coef_index = group_keys.index("contraction.coef")
     coefs = sorted({key[coef_index] for key in groups})
     settings = sorted({key[:coef_index] + key[coef_index + 1:] for key in groups}, key=_order)

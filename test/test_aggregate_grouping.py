@@ -1,0 +1,40 @@
+"""examples/offline_rl/aggregate.py's grouping: which settings split the groups of the table and of the bars."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+AGGREGATE = Path(__file__).resolve().parents[1] / "examples" / "offline_rl" / "aggregate.py"
+
+
+@pytest.fixture(scope="module")
+def aggregate():
+    spec = importlib.util.spec_from_file_location("aggregate_example", AGGREGATE)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rec(name, coef, fraction, seed):
+    return {"config": {"dataset": "pointmaze/umaze", "algo.name": name, "contraction.coef": coef, "seed": seed,
+                       "replay_buffer.data_fraction": fraction}}
+
+
+def test_a_setting_that_follows_gamma_splits_the_table_not_the_bars(aggregate):
+    records = [_rec(n, c, f, s) for n, c in (("edp", 0.0), ("cdp", 0.1)) for f in (1.0, 0.1) for s in (0, 1)]
+    keys, groups = aggregate.group_records(records)
+    assert keys == ["dataset", "contraction.coef", "algo.name", "replay_buffer.data_fraction"] and len(groups) == 4
+    keys, groups = aggregate.group_records(records, drop_followers=True)
+    assert keys == ["dataset", "contraction.coef", "replay_buffer.data_fraction"] and len(groups) == 4
+    assert all(len(v) == 2 for v in groups.values())  # the seeds, never split
+
+
+def test_a_setting_that_varies_within_one_gamma_is_kept(aggregate):
+    # two names at one gamma (e.g. EDP and IDQL at 0): the name splits groups that gamma alone would merge
+    records = [_rec("edp", 0.0, 1.0, 0), _rec("idql", 0.0, 1.0, 0), _rec("cdp", 0.1, 1.0, 0)]
+    keys, groups = aggregate.group_records(records, drop_followers=True)
+    assert "algo.name" in keys and len(groups) == 3
