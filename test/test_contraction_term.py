@@ -123,3 +123,28 @@ def test_contraction_loss_without_coef_computes_nothing(monkeypatch):
     actor = ContractiveDiffusionActor(3, 5, num_steps=3)
     loss, lam, violation = contraction_loss(actor, ContractionConfig(), *_inputs(4))
     assert calls == [] and float(loss) == 0 and torch.isnan(lam) and torch.isnan(violation)
+
+
+def test_default_term_on_a_dit_chunk_actor_matches_the_exact_jacobian():
+    """The matrix-free default (what a DiT's 16 x 7 chunk gets) through the actor's flatten / token reshape
+    equals, averaged over probes, the exact term from the Jacobian of the flattened chunk: no mixing of
+    samples or of the chunk's steps on the way."""
+    torch.manual_seed(0)
+    actor = ContractiveDiffusionActor((4, 3), 5, denoiser_type="dit",
+                                      denoiser_kwargs={"d_model": 16, "num_layers": 1, "num_heads": 2})
+    with torch.no_grad():  # adaLN-Zero starts as the identity block: give its gates weight
+        for p in actor.parameters():
+            if not p.abs().sum():
+                p.normal_(0, 0.1)
+    flat, noise, t, cond = torch.rand(4, 12) * 2 - 1, torch.randn(4, 12), torch.rand(4) * 0.9 + 0.05, torch.randn(4, 5)
+    exact, _ = contraction_term(actor, flat, noise, t, cond, ContractionConfig(coef=1.0, estimator="exact"))
+    reps = 400
+    rep = lambda v: v.repeat(reps, *([1] * (v.ndim - 1)))  # noqa: E731
+    torch.manual_seed(1)
+    with torch.no_grad():
+        est, _ = contraction_term(actor, rep(flat), rep(noise), rep(t), rep(cond),
+                                  ContractionConfig(coef=1.0, estimator="matrix_free", batch_size=None))
+    est = est.reshape(reps, 4)
+    se = est.std(0) / reps ** 0.5
+    assert bool((se < 0.03 * exact.detach()).all()), (exact, se)  # precise enough to tell a 12% error
+    assert bool((exact > 0).all()) and bool(((est.mean(0) - exact.detach()).abs() < 4 * se).all()), (est.mean(0), exact, se)
