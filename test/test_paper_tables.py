@@ -316,7 +316,7 @@ def test_real_run_folders_give_a_table(mode, folder, columns, capsys):
 
     dataset = table[1][0]
     name = "eval/normalized_score" if mode == "offline" else "eval/success_rate"
-    finals = [json.loads(p.read_text()) for p in root.glob("*/summary.json")]
+    finals = [json.loads(p.read_text()) for p in root.rglob("summary.json")]  # full/N or full/<group>/N
     values = [s["final"][name] for s in finals if s["dataset"] == dataset and s["contraction_coef"] > 0]
     assert values and table[1][-1].strip("*") == cell(values, 1 if mode == "offline" else 2)
 
