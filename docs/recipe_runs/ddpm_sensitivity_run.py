@@ -21,41 +21,36 @@ OUT = Path(__file__).parent / "ddpm_sensitivity.jsonl"
 SETTINGS = (("ddpm", 100), ("dpmsolver++_2m", 15))
 
 
+def measure(original, agent, env, cfg, step, ref, diagnostic_obs, metrics):
+    actor = agent.diffusion_actor
+    if diagnostic_obs is None:
+        return
+    row = {"algo": cfg.algo.name, "seed": cfg.seed, "steps": step, "score": metrics.get("eval/normalized_score")}
+    saved = (actor.solver, actor.num_steps, actor.clip_denoised)
+    try:
+        with agent.loss.target_actor_network_params.to_module(actor):
+            for solver, num_steps in SETTINGS:
+                actor.solver, actor.num_steps = solver, num_steps
+                for clip in (True, False):
+                    actor.clip_denoised = clip
+                    key = f"{solver}_{num_steps}_{'clip' if clip else 'noclip'}"
+                    row[f"{key}_sensitivity"] = runs.median_sampler_sensitivity(
+                        actor, diagnostic_obs, len(diagnostic_obs), seed=step, step_noise_seed=step + 1)
+                actor.clip_denoised = True
+                with torch.no_grad():
+                    gen = torch.Generator().manual_seed(step + 1)
+                    a = actor.sample(diagnostic_obs, num_samples=16, generator=gen)
+                at_bound = (a >= actor.action_high) | (a <= actor.action_low)
+                row[f"{solver}_{num_steps}_at_bound"] = float(at_bound.float().mean())
+    finally:
+        actor.solver, actor.num_steps, actor.clip_denoised = saved
+    print(json.dumps(row), flush=True)
+    with open(OUT, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
 def main():
-    mod = patch.load_offline_example()
-    original = mod.evaluate
-
-    def evaluate(agent, env, cfg, step, ref, diagnostic_obs):
-        metrics = original(agent, env, cfg, step, ref, diagnostic_obs)
-        actor = agent.diffusion_actor
-        if actor is None or step != cfg.optim.gradient_steps or diagnostic_obs is None:
-            return metrics
-        row = {"algo": cfg.algo.name, "seed": cfg.seed, "steps": step,
-               "score": metrics.get("eval/normalized_score")}
-        saved = (actor.solver, actor.num_steps, actor.clip_denoised)
-        try:
-            with agent.loss.target_actor_network_params.to_module(actor):
-                for solver, num_steps in SETTINGS:
-                    actor.solver, actor.num_steps = solver, num_steps
-                    for clip in (True, False):
-                        actor.clip_denoised = clip
-                        key = f"{solver}_{num_steps}_{'clip' if clip else 'noclip'}"
-                        row[f"{key}_sensitivity"] = runs.median_sampler_sensitivity(
-                            actor, diagnostic_obs, len(diagnostic_obs), seed=step, step_noise_seed=step + 1)
-                    actor.clip_denoised = True
-                    with torch.no_grad():
-                        gen = torch.Generator().manual_seed(step + 1)
-                        a = actor.sample(diagnostic_obs, num_samples=16, generator=gen)
-                    at_bound = (a >= actor.action_high) | (a <= actor.action_low)
-                    row[f"{solver}_{num_steps}_at_bound"] = float(at_bound.float().mean())
-        finally:
-            actor.solver, actor.num_steps, actor.clip_denoised = saved
-        print(json.dumps(row), flush=True)
-        with open(OUT, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        return metrics
-
-    patch.run_offline_example(mod, evaluate)
+    patch.run_with_extra_evaluation(measure, last_only=True)
 
 
 if __name__ == "__main__":

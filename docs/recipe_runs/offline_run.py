@@ -15,14 +15,11 @@ import patch  # noqa: E402
 def main():
     td, lw = patch.apply()
     print(f"training times: {td}, weighting: {lw}", flush=True)
-    mod = patch.load_offline_example()
     variants = [int(v) for v in os.environ.get("CDP_EVAL_VARIANTS", "").split(",") if v]
-    original = mod.evaluate
 
-    def evaluate(agent, env, cfg, step, ref, diagnostic_obs):
-        metrics = original(agent, env, cfg, step, ref, diagnostic_obs)
-        if agent.diffusion_actor is None or not hasattr(agent.policy, "num_candidates"):
-            return metrics
+    def candidate_counts(original, agent, env, cfg, step, ref, diagnostic_obs, metrics):
+        if not hasattr(agent.policy, "num_candidates"):
+            return
         default_n = agent.policy.num_candidates
         for n in variants:
             agent.policy.num_candidates = n
@@ -32,9 +29,8 @@ def main():
                 agent.policy.num_candidates = default_n
             key = "eval/normalized_score" if "eval/normalized_score" in extra else "eval/return"
             metrics[f"eval/n{n}_{key.split('/')[1]}"] = extra[key]
-        return metrics
 
-    patch.run_offline_example(mod, evaluate)
+    patch.run_with_extra_evaluation(candidate_counts)
 
 
 if __name__ == "__main__":

@@ -14,30 +14,24 @@ sys.path.insert(0, str(Path(__file__).parent))
 import patch  # noqa: E402
 
 
+def swap(original, agent, env, cfg, step, ref, diagnostic_obs, metrics):
+    actor = agent.diffusion_actor
+    saved = (actor.solver, actor.num_steps)
+    try:
+        for solver, num_steps in SOLVER_SWAP_GRID:
+            actor.solver, actor.num_steps = solver, num_steps
+            extra = original(agent, env, cfg, step, ref, diagnostic_obs)
+            name = f"eval/swap_{solver}_{num_steps}"
+            metrics[f"{name}_normalized_score"] = extra["eval/normalized_score"]
+            if "eval/sampler_sensitivity" in extra:
+                metrics[f"{name}_sensitivity"] = extra["eval/sampler_sensitivity"]
+            print(f"swap {solver} {num_steps}: {extra['eval/normalized_score']:.1f}", flush=True)
+    finally:
+        actor.solver, actor.num_steps = saved
+
+
 def main():
-    mod = patch.load_offline_example()
-    original = mod.evaluate
-
-    def evaluate(agent, env, cfg, step, ref, diagnostic_obs):
-        metrics = original(agent, env, cfg, step, ref, diagnostic_obs)
-        actor = agent.diffusion_actor
-        if actor is None or step != cfg.optim.gradient_steps:
-            return metrics
-        saved = (actor.solver, actor.num_steps)
-        try:
-            for solver, num_steps in SOLVER_SWAP_GRID:
-                actor.solver, actor.num_steps = solver, num_steps
-                extra = original(agent, env, cfg, step, ref, diagnostic_obs)
-                name = f"eval/swap_{solver}_{num_steps}"
-                metrics[f"{name}_normalized_score"] = extra["eval/normalized_score"]
-                if "eval/sampler_sensitivity" in extra:
-                    metrics[f"{name}_sensitivity"] = extra["eval/sampler_sensitivity"]
-                print(f"swap {solver} {num_steps}: {extra['eval/normalized_score']:.1f}", flush=True)
-        finally:
-            actor.solver, actor.num_steps = saved
-        return metrics
-
-    patch.run_offline_example(mod, evaluate)
+    patch.run_with_extra_evaluation(swap, last_only=True)
 
 
 if __name__ == "__main__":

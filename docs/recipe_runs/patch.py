@@ -47,3 +47,19 @@ def run_offline_example(mod, evaluate):
         inner = inner.__wrapped__
     inner.__module__ = "__main__"  # Hydra then finds config.yaml beside the script's file
     mod.main()
+
+
+def run_with_extra_evaluation(extra, *, last_only=False):
+    """Run the offline example (overrides from sys.argv) with ``extra(original, agent, env, cfg, step, ref,
+    diagnostic_obs, metrics)`` after each of its evaluations of a diffusion actor (``last_only``: the final one
+    only); ``original`` is the example's own ``evaluate``, and ``extra`` adds its entries to ``metrics``."""
+    mod = load_offline_example()
+    original = mod.evaluate
+
+    def evaluate(agent, env, cfg, step, ref, diagnostic_obs):
+        metrics = original(agent, env, cfg, step, ref, diagnostic_obs)
+        if agent.diffusion_actor is not None and (not last_only or step == cfg.optim.gradient_steps):
+            extra(original, agent, env, cfg, step, ref, diagnostic_obs, metrics)
+        return metrics
+
+    run_offline_example(mod, evaluate)
