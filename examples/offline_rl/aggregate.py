@@ -124,10 +124,9 @@ def group_records(records: list[dict], drop_followers: bool = False) -> tuple[li
                and not any(key == k or (k.endswith(".") and key.startswith(k)) for k in IGNORED)]
     always = ["dataset", "contraction.coef"]
     if drop_followers:
-        def follows_coef(key):
-            seen = {}
-            return all(seen.setdefault(r["config"]["contraction.coef"], repr(r["config"].get(key)))
-                       == repr(r["config"].get(key)) for r in records)
+        def follows_coef(key):  # as many (gamma, value) pairs as gammas
+            pairs = {(r["config"]["contraction.coef"], repr(r["config"].get(key))) for r in records}
+            return len(pairs) == len({coef for coef, _ in pairs})
         varying = [k for k in varying if not follows_coef(k)]
     group_keys = always + [k for k in varying if k not in always]
     groups: dict[tuple, list[dict]] = {}
