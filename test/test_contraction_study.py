@@ -76,6 +76,8 @@ def test_variant_labels_name_every_non_default_setting(study):
     V = study.Variant
     assert V().label("frobenius_x0") == "frobenius_x0" and V(every=8).label("none") == "none"
     assert V(every=8).label("frobenius_x0") == "frobenius_x0/e8"
+    assert V(every=4, amortise="reuse").label("frobenius_x0") == "frobenius_x0/r4"
+    assert V(amortise="reuse").label("frobenius_x0") == "frobenius_x0"  # no amortisation: nothing to reuse
     assert V(batch=8, power_iterations=1, every=4).label("end_to_end") == "end_to_end/b8/p1/e4"
     assert V(batch=8).label("frobenius_x0") == "frobenius_x0"  # --batch is chain's and end_to_end's
     assert V(subbatch=64).label("frobenius_x0") == "frobenius_x0/n64"  # --subbatch the other types'

@@ -91,6 +91,7 @@ class ToyRunConfig:
     contraction_batch_size: int | None = None  # penalise a sub-batch (chain runs the sampler per sample)
     contraction_power_iterations: int = 3
     contraction_every: int = 1  # amortised term: one step in this many (ContractionConfig.every)
+    contraction_amortise: str = "weight"  # ... and how (ContractionConfig.amortise: "weight" or "reuse")
     seed: int = 0
     steps: int = 3000
     # the recipe of docs/recipe.md ('Toy'): with uniform times, lr 1e-3 and batch 256 plain DBC's spread is 3x the
@@ -186,7 +187,7 @@ def train_toy(cfg: ToyRunConfig, progress: bool = False) -> ToyResult:
                                               time_fraction=cfg.contraction_time_fraction,
                                               batch_size=cfg.contraction_batch_size,
                                               num_power_iterations=cfg.contraction_power_iterations,
-                                              every=cfg.contraction_every),
+                                              every=cfg.contraction_every, amortise=cfg.contraction_amortise),
                       time_distribution=cfg.time_distribution, loss_weighting=cfg.loss_weighting)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr)
     if cfg.lr_schedule not in ("constant", "cosine"):

@@ -65,6 +65,9 @@ def parse_args(argv=None):
                    help="penalise only this many samples per step (the other types; reported as TYPE/nN)")
     p.add_argument("--every", type=int, default=1,
                    help="amortised term: on one step in this many, weighted by it (reported as TYPE/eN when not 1)")
+    p.add_argument("--amortise", choices=("weight", "reuse"), default="weight",
+                   help="with --every: weight the term by it (lazy regularisation) or reuse its gradient on the "
+                        "skipped steps (reported as TYPE/rN)")
     p.add_argument("--swap-samples", type=int, default=256, help="samples per state in the solver-swap evaluation")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel, one thread each")
     p.add_argument("--out", type=Path, default=Path("outputs/contraction_study"))
@@ -90,7 +93,8 @@ class Variant:
     """The penalty's settings other than its type and gamma, the same for every run of one study call.
 
     ``batch`` is the trajectories that ``chain`` and ``end_to_end`` penalise per step, ``subbatch`` the samples
-    the other types penalise (None: the whole batch); ``every`` amortises the term over that many steps.
+    the other types penalise (None: the whole batch); ``every`` amortises the term over that many steps,
+    ``amortise`` says how (``ContractionConfig.amortise``).
     """
 
     threshold: float = ToyRunConfig.contraction_threshold
@@ -98,10 +102,11 @@ class Variant:
     power_iterations: int = 3
     every: int = 1
     subbatch: int | None = None
+    amortise: str = "weight"
 
     @classmethod
     def from_args(cls, args) -> Variant:
-        return cls(args.threshold, args.batch, args.power_iterations, args.every, args.subbatch)
+        return cls(args.threshold, args.batch, args.power_iterations, args.every, args.subbatch, args.amortise)
 
     def batch_size(self, typ: str) -> int | None:
         """Samples (or trajectories) penalised per step by ``typ``."""
@@ -120,7 +125,9 @@ class Variant:
         if typ not in TRAJECTORY_TYPES and self.subbatch is not None:
             name += f"/n{self.subbatch}"
         name = name if self.power_iterations == 3 else f"{name}/p{self.power_iterations}"
-        return name if self.every == 1 else f"{name}/e{self.every}"
+        if self.every == 1:
+            return name
+        return f"{name}/{'r' if self.amortise == 'reuse' else 'e'}{self.every}"
 
     def run_key(self, modes: int, typ: str, coef: float, seed: int, steps: int) -> str:
         return f"m{modes}/{self.label(typ)}/{coef:g}/s{seed}/{steps}"
@@ -133,6 +140,7 @@ def one_run(modes, typ, coef, seed, steps, swap_samples, variant: Variant = Vari
     cfg = ToyRunConfig(contraction_type=typ if coef > 0 else "step_map", contraction_coef=coef, seed=seed,
                        steps=steps, contraction_batch_size=batch, contraction_threshold=variant.threshold,
                        contraction_power_iterations=variant.power_iterations, contraction_every=variant.every,
+                       contraction_amortise=variant.amortise,
                        mixture=ToyMixture(num_modes=modes))
     result = train_toy(cfg)
     swap = evaluate_solver_swap(
@@ -140,6 +148,7 @@ def one_run(modes, typ, coef, seed, steps, swap_samples, variant: Variant = Vari
     return {"key": variant.run_key(modes, typ, coef, seed, steps), "modes": modes, "type": variant.label(typ),
             "coef": coef, "seed": seed, "steps": steps, "contraction_batch_size": batch,
             "threshold": variant.threshold, "power_iterations": variant.power_iterations, "every": variant.every,
+            **({"amortise": variant.amortise} if variant.every > 1 else {}),
             "wall_s": round(time.time() - start, 1), **{k: float(v) for k, v in result.metrics.items()},
             "solver_swap": swap}
 

@@ -21,7 +21,7 @@ from .jacobian import (
     symmetrize,
     vjp_batched,
 )
-from .config import DEFAULT_CONTRACTION_TYPE, ESTIMATORS, ContractionConfig
+from .config import AMORTISE_MODES, DEFAULT_CONTRACTION_TYPE, ESTIMATORS, ContractionConfig
 from .losses import (
     CONTRACTION_TYPES,
     PENALTIES,
@@ -40,7 +40,7 @@ from .losses import (
 )
 
 __all__ = [
-    "CONTRACTION_TYPES", "ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS", "PENALTIES", "SAMPLER_PENALTIES", "PenaltyInputs",
+    "AMORTISE_MODES", "CONTRACTION_TYPES", "ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS", "PENALTIES", "SAMPLER_PENALTIES", "PenaltyInputs",
     "SOLVER_SWAP_GRID", "STEP_MAP_TYPES", "action_spread", "evaluate_solver_swap", "actor_sensitivity", "chain_hinge", "register_penalty", "spectral_norm",
     "batched_jacobian", "contraction_penalty", "eigen_hinge",
     "finite_difference_sensitivity", "hutchinson_sq_frobenius", "jacobian_x0_from_eps", "jvp_batched",

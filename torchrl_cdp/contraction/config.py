@@ -16,7 +16,7 @@ Example:
     >>> ContractionConfig.from_dict({"gamma": 1.0})
     Traceback (most recent call last):
     ...
-    ValueError: unknown contraction setting(s) ['gamma']; expected keys among ['batch_size', 'coef', 'estimator', 'every', 'num_power_iterations', 'num_probes', 'threshold', 'time_fraction', 'type']
+    ValueError: unknown contraction setting(s) ['gamma']; expected keys among ['amortise', 'batch_size', 'coef', 'estimator', 'every', 'num_power_iterations', 'num_probes', 'threshold', 'time_fraction', 'type']
 """
 from __future__ import annotations
 
@@ -25,12 +25,14 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-__all__ = ["ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS"]
+__all__ = ["AMORTISE_MODES", "ContractionConfig", "DEFAULT_CONTRACTION_TYPE", "ESTIMATORS"]
 
 #: chosen by the contraction study on converged toy models (docs/results.md, "The contraction study"): the one
 #: form that lowered end-to-end sensitivity and within-mode spread on both tasks without losing a mode (gamma 10)
 DEFAULT_CONTRACTION_TYPE = "frobenius_x0"
 ESTIMATORS = ("auto", "exact", "matrix_free")
+#: how ``every > 1`` spreads the term over the calls that skip it (``ContractionConfig.amortise``)
+AMORTISE_MODES = ("weight", "reuse")
 
 
 def _number(name: str, value, kind=float):
@@ -56,6 +58,11 @@ class ContractionConfig:
             weighted by ``every * coef`` so that its mean over calls is unchanged, and adds 0 on the others
             (logging the last computed ``lambda_max`` and violation). Calls without grad (evaluation)
             always compute it, weighted by ``coef``. ``1``: every call (the paper).
+        amortise: how ``every > 1`` amortises: ``"weight"`` as above (lazy regularisation, the penalty's
+            gradient once in ``every`` calls, ``every`` times larger); ``"reuse"`` computes the penalty's
+            gradient once in ``every`` calls at weight ``coef`` and adds that same gradient on each of the
+            ``every`` calls (the others reuse it, stale by at most ``every - 1`` updates), so the optimizer
+            sees a steady term instead of spikes. No effect with ``every = 1``.
     """
 
     coef: float = 0.0
@@ -67,6 +74,7 @@ class ContractionConfig:
     estimator: str = "auto"
     num_probes: int = 1
     every: int = 1
+    amortise: str = "weight"
 
     def __post_init__(self):
         from .losses import PENALTIES, SAMPLER_PENALTIES  # the registry lives with the penalties
@@ -102,6 +110,8 @@ class ContractionConfig:
         set_(self, "every", _number("every", self.every, int))
         if self.every < 1:
             raise ValueError(f"contraction every must be >= 1, got {self.every} (1: the term on every training call)")
+        if self.amortise not in AMORTISE_MODES:
+            raise ValueError(f"unknown contraction amortise {self.amortise!r}; expected one of {list(AMORTISE_MODES)}")
 
     @property
     def enabled(self) -> bool:

@@ -171,6 +171,10 @@ class ContractionClock:
     and the statistics of the last call that did. Each loss holds one; a call without grad (evaluation)
     neither advances it nor skips the term.
 
+    With ``amortise="reuse"`` the clock also keeps the penalty's last gradient, one tensor per parameter of
+    ``params`` (the loss's actor parameters, a TensorDict or a sequence of tensors), which the skipped calls
+    add again.
+
     Examples:
         >>> from torchrl_cdp.contraction import ContractionConfig
         >>> clock, cfg = ContractionClock(), ContractionConfig(coef=1.0, every=3)
@@ -178,9 +182,12 @@ class ContractionClock:
         [True, False, False, True, False, False]
     """
 
-    def __init__(self):
+    def __init__(self, params=None):
         self.calls = 0
         self.last: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.params = params
+        self.grads: list[torch.Tensor | None] | None = None  # amortise="reuse": the last penalty gradient
+        self.value: torch.Tensor | None = None  # ... and the weighted penalty it came from
 
     def due(self, config: ContractionConfig) -> bool:
         if config.every == 1 or not torch.is_grad_enabled():
@@ -189,8 +196,35 @@ class ContractionClock:
         self.calls += 1
         return due
 
+    def leaves(self) -> list[torch.Tensor]:
+        """The tensors of ``params`` that take a gradient, in a fixed order."""
+        if self.params is None:
+            raise ValueError("contraction amortise='reuse' needs the actor's parameters: build the loss's "
+                             "ContractionClock(params) with them (DBCLoss, EDPLoss and IDQLLoss do)")
+        values = self.params.values(True, True) if isinstance(self.params, TensorDictBase) else self.params
+        return [p for p in values if isinstance(p, torch.Tensor) and p.requires_grad]
+
     def __repr__(self):
         return f"{type(self).__name__}(calls={self.calls})"
+
+
+def _reused_term(clock: ContractionClock, fresh: torch.Tensor | None) -> torch.Tensor:
+    """``amortise="reuse"``: a scalar whose value is the last computed weighted penalty and whose gradient
+    with respect to the actor's parameters is that penalty's gradient (computed now from ``fresh`` if
+    given, else the cached one): ``value + s - s.detach()`` with ``s = sum_p <p, g_p>``."""
+    leaves = clock.leaves()
+    if fresh is not None:
+        # the penalty shares the encoder's graph with the diffusion loss: keep it for the caller's backward
+        grads = torch.autograd.grad(fresh, leaves, retain_graph=True, allow_unused=True)
+        clock.grads, clock.value = [None if g is None else g.detach() for g in grads], fresh.detach()
+    if len(clock.grads) != len(leaves):
+        raise RuntimeError(f"the actor has {len(leaves)} parameter tensors, the reused contraction gradient "
+                           f"{len(clock.grads)}: the parameters changed since it was computed")
+    pairs = [(p, g) for p, g in zip(leaves, clock.grads) if g is not None]
+    if not pairs:
+        return clock.value
+    s = torch.stack([(p * g).sum() for p, g in pairs]).sum()
+    return clock.value + (s - s.detach())
 
 
 def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, cond,
@@ -200,10 +234,15 @@ def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise
     ``(0, NaN, NaN)`` and no Jacobian is computed. Call it with the actor's parameters in place.
 
     With ``config.every = k > 1`` and the loss's ``clock``, a training call computes the term only when the
-    clock says so, weighted by ``k * coef``; the other calls return 0 and the last computed statistics (NaN
-    before the first).
+    clock says so. ``amortise="weight"``: weighted by ``k * coef`` there, the other calls return 0 and the
+    last computed statistics (NaN before the first). ``amortise="reuse"``: weighted by ``coef``, and every
+    call returns a term whose gradient is the last computed one (and whose value is its weighted penalty).
     """
     skipped = clock is not None and config.enabled and not clock.due(config)
+    reuse = (clock is not None and config.every > 1 and config.amortise == "reuse" and torch.is_grad_enabled()
+             and config.enabled)
+    if reuse and skipped and clock.grads is not None:
+        return _reused_term(clock, None), *clock.last
     if not config.enabled or skipped:
         nan = torch.full((), float("nan"), device=flat.device)
         stats = clock.last if skipped and clock.last is not None else (nan, nan)
@@ -212,6 +251,8 @@ def contraction_loss(actor, config: ContractionConfig, flat: torch.Tensor, noise
     stats = (lam.detach().mean(), penalty.detach().mean())
     if clock is not None:
         clock.last = stats
+    if reuse:
+        return _reused_term(clock, config.coef * penalty.mean()), *stats
     weight = config.coef * (config.every if torch.is_grad_enabled() else 1)
     return weight * penalty.mean(), *stats
 

@@ -80,9 +80,10 @@ class DBCLoss(LossModule):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         self.contraction = ContractionConfig.coerce(contraction)
-        self._contraction_clock = ContractionClock()  # contraction.every > 1: which calls compute the term
         self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self.convert_to_functional(actor_network, "actor_network")
+        # contraction.every > 1: which calls compute the term (and, amortise='reuse', its last gradient)
+        self._contraction_clock = ContractionClock(self.actor_network_params)
         self.reduction = reduction
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:

@@ -209,12 +209,13 @@ class EDPLoss(LossModule):
             raise ValueError(f"qvalue_network takes actions of size {q_action_dim} but the actor's actions have "
                              f"shape {actor_network.action_shape} (size {actor_network.action_numel})")
         self.contraction = ContractionConfig.coerce(contraction)
-        self._contraction_clock = ContractionClock()  # contraction.every > 1: which calls compute the term
         self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         self._set_deprecated_ctor_keys(priority=priority_key)
         self.use_prioritized_weights = use_prioritized_weights
         self.deactivate_vmap = deactivate_vmap
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
+        # contraction.every > 1: which calls compute the term (and, amortise='reuse', its last gradient)
+        self._contraction_clock = ContractionClock(self.actor_network_params)
         # with separate_losses, parameters shared with the actor enter the critic as detached copies
         policy_params = list(actor_network.parameters()) if separate_losses else None
         self.convert_to_functional(qvalue_network, "qvalue_network", expand_dim=int(num_qvalue_nets),

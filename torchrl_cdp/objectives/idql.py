@@ -174,7 +174,8 @@ class IDQLLoss(IQLLoss):
                          loss_function=loss_function, expectile=float(expectile), separate_losses=separate_losses,
                          reduction=reduction, deactivate_vmap=deactivate_vmap, scalar_output_mode="exclude")
         self.contraction = contraction
-        self._contraction_clock = ContractionClock()  # contraction.every > 1: which calls compute the term
+        # contraction.every > 1: which calls compute the term (and, amortise='reuse', its last gradient)
+        self._contraction_clock = ContractionClock(self.actor_network_params)
         self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
         del self.temperature  # IQL's advantage-weighting temperature: IDQL's actor loss has none
 

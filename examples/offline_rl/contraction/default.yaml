@@ -11,3 +11,5 @@ estimator: auto           # auto (exact Jacobians up to 16 action dims, else mat
 num_probes: 1             # Hutchinson probes of the matrix-free Frobenius estimators
 every: 1                  # amortise: the term on one training step in this many, weighted by it (lazy
                           # regularisation; docs/benchmarks.md: its cost); 1: every step (the paper)
+amortise: weight          # every > 1: weight (the term once in `every` steps, `every` times larger) or reuse
+                          # (its gradient computed once in `every` steps and added on each of them)
