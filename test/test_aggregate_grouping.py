@@ -38,3 +38,16 @@ def test_a_setting_that_varies_within_one_gamma_is_kept(aggregate):
     records = [_rec("edp", 0.0, 1.0, 0), _rec("idql", 0.0, 1.0, 0), _rec("cdp", 0.1, 1.0, 0)]
     keys, groups = aggregate.group_records(records, drop_followers=True)
     assert "algo.name" in keys and len(groups) == 3
+
+
+def test_a_contraction_field_added_since_an_older_run_does_not_split_it_off(aggregate, tmp_path):
+    # the older run's contraction node lacks `amortise` (added later); it ran with the default, so one group
+    for name, extra in (("old", ""), ("new", "  amortise: weight\n")):
+        hydra = tmp_path / name / ".hydra"
+        hydra.mkdir(parents=True)
+        (hydra / "config.yaml").write_text(f"dataset: scripted/lift\nseed: 0\ncontraction:\n  coef: 0.01\n"
+                                           f"  every: 1\n{extra}")
+    records = [aggregate.run_record(run, 1) for run in aggregate.find_runs(tmp_path)]
+    assert all(r["config"]["contraction.amortise"] == "weight" for r in records)
+    keys, groups = aggregate.group_records(records)
+    assert keys == ["dataset", "contraction.coef"] and len(groups) == 1

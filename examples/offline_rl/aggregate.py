@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
+from torchrl_cdp.contraction import ContractionConfig
 from torchrl_cdp.runs import LEGACY_CONTRACTION_KEYS, AlgoSpec
 from torchrl_cdp.training import read_scalars
 
@@ -68,6 +69,8 @@ def run_record(run_dir: Path, last: int) -> dict:
             if f"loss.{old}" in config:
                 config[f"contraction.{key}"] = config.pop(f"loss.{old}")
     config["contraction.coef"] = float(config["contraction.coef"])  # `=0` and `=0.0` are one group
+    for f in fields(ContractionConfig):  # a field added since the run (e.g. amortise): the default it ran with
+        config.setdefault(f"contraction.{f.name}", f.default)
     scalars = read_scalars(run_dir)
     values = {}
     for title, name in METRICS.items():
