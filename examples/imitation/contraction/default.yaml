@@ -5,7 +5,8 @@
 type: frobenius_x0
 threshold: 0.1            # beta
 num_power_iterations: 3
-time_fraction: 1.0        # every diffusion time (the authors' imitation setting)
+time_fraction: 0.1        # the late 10% of diffusion time, as offline (the authors' imitation code: 1.0, every
+                          # time; on scripted PickPlaceCan that cost fit and success: docs/results.md)
 batch_size: 64            # penalise this many samples per batch (cost control on CPU); null: all (the paper)
 estimator: auto           # auto (exact Jacobians up to 16 action dims, else matrix-free), exact or matrix_free
 num_probes: 1             # Hutchinson probes of the matrix-free Frobenius estimators
