@@ -21,10 +21,10 @@ GRID is one of :data:`GRIDS`:
 
 The algorithms are the ``algo/<name>.yaml`` rows of the family (``--algos`` picks others, in the order given);
 each runs with its own file's settings. On an imitation task the contractive rows (``algo.uses_contraction``)
-get the task's gamma (:data:`TASK_GAMMA`: the paper's Table 5 for Lift, PickPlaceCan; ``--gamma`` overrides it)
-in a multirun of their own; the offline rows keep their algo file's gamma unless ``--gamma`` is given. Runs go
-to ``OUT_DIR/[<task>/]<setting>[/baselines|/contractive]`` (the task level with more than one task, the groups
-when the contractive rows get a gamma of their own);
+get the task's gamma (:data:`TASK_GAMMA`: the paper's Table 5 for Lift, PickPlaceCan; CDP-DiT its own,
+:data:`ROW_GAMMA`; ``--gamma`` overrides both) in a multirun of their own per gamma; the offline rows keep their algo file's gamma unless ``--gamma`` is given. Runs go
+to ``OUT_DIR/[<task>/]<setting>[/baselines|/contractive|/contractive_gamma<G>]`` (the task level with more than one
+task, the groups when the contractive rows get a gamma of their own);
 ``key=value`` arguments are Hydra overrides for every run. Two runs at a time (``--jobs``), one thread each.
 ``--dry-run`` prints the commands (one line each, shell-quoted) instead of running them.
 """
@@ -51,6 +51,10 @@ SETTINGS = {
 }
 #: the scripted imitation tasks and the gamma of their contractive rows (the paper's Table 5, low-dim)
 TASK_GAMMA = {"lift": 0.01, "can": 0.1}
+#: contractive rows that take another gamma than the task's (a grid's ``--gamma`` still overrides them): CDP-DiT keeps
+#: its file's 0.01, with which it matched DBC-DiT on PickPlaceCan, where the task's 0.1 cost the DiT its fit and every
+#: episode (docs/results.md, "Why CDP-DiT failed")
+ROW_GAMMA = {"cdp_dit": 0.01}
 
 
 @dataclass(frozen=True)
@@ -109,10 +113,13 @@ def commands(family: str, grid_name: str, out: str, overrides: list[str], *, alg
             folder = f"{out}/{task}/{setting}" if len(task_names) > 1 else f"{out}/{setting}"
             dataset = f"dataset={grid.datasets}" if task is None else f"dataset=scripted/{task}"
             groups = [("", rows, [])]
-            if task_gamma is not None:  # the contractive rows get the gamma, in a multirun of their own
-                groups = [("/baselines", [r for r in rows if not specs[r].uses_contraction], []),
-                          ("/contractive", [r for r in rows if specs[r].uses_contraction],
-                           [f"contraction.coef={task_gamma:g}"])]
+            if task_gamma is not None:  # the contractive rows get the gamma, in a multirun of their own per gamma
+                groups = [("/baselines", [r for r in rows if not specs[r].uses_contraction], [])]
+                contractive = [r for r in rows if specs[r].uses_contraction]
+                row_gamma = {r: task_gamma if gamma is not None else ROW_GAMMA.get(r, task_gamma) for r in contractive}
+                for g in sorted(set(row_gamma.values()), key=lambda g: g != task_gamma):  # the task's gamma first
+                    suffix = "/contractive" if g == task_gamma else f"/contractive_gamma{g:g}"
+                    groups.append((suffix, [r for r in contractive if row_gamma[r] == g], [f"contraction.coef={g:g}"]))
             for suffix, members, gamma_args in groups:
                 if not members:
                     continue

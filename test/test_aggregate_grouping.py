@@ -51,3 +51,15 @@ def test_a_contraction_field_added_since_an_older_run_does_not_split_it_off(aggr
     assert all(r["config"]["contraction.amortise"] == "weight" for r in records)
     keys, groups = aggregate.group_records(records)
     assert keys == ["dataset", "contraction.coef"] and len(groups) == 1
+
+
+def test_without_a_term_its_settings_do_not_split_groups(aggregate, tmp_path):
+    # two DBC runs (gamma 0) made before and after a change of the contraction node's time_fraction: one group
+    for name, fraction in (("a", 1.0), ("b", 0.1)):
+        hydra = tmp_path / name / ".hydra"
+        hydra.mkdir(parents=True)
+        (hydra / "config.yaml").write_text(f"dataset: scripted/can\nseed: 0\ncontraction:\n  coef: 0.0\n"
+                                           f"  time_fraction: {fraction}\n")
+    records = [aggregate.run_record(run, 1) for run in aggregate.find_runs(tmp_path)]
+    keys, groups = aggregate.group_records(records)
+    assert keys == ["dataset", "contraction.coef"] and len(groups) == 1

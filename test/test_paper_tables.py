@@ -388,21 +388,30 @@ def test_imitation_grids_dry_run(tmp_path):
     *train, table = commands
     plain, contractive = ["bc_gmm", "dp_dit", "dp_unet", "dbc_dit"], ["cdp_dit", "cdp_unet"]
     gamma = {"lift": "0.01", "can": "0.1"}  # the paper's Table 5, low-dim
-    # per task one multirun of the rows without contraction, then one of the cdp rows with the task's gamma
-    assert [(overrides(c)["dataset"], overrides(c)["algo"]) for c in train] == [
-        (f"scripted/{task}", ",".join(group)) for task in ("lift", "can") for group in (plain, contractive)]
+    # per task one multirun of the rows without contraction, then one per gamma of the cdp rows: the task's, and
+    # CDP-DiT's own 0.01 where it differs (PickPlaceCan)
+    assert [(overrides(c)["dataset"], overrides(c)["algo"], overrides(c).get("contraction.coef")) for c in train] == [
+        ("scripted/lift", ",".join(plain), None), ("scripted/lift", ",".join(contractive), "0.01"),
+        ("scripted/can", ",".join(plain), None), ("scripted/can", "cdp_unet", "0.1"), ("scripted/can", "cdp_dit", "0.01")]
     for command in train:
         args = overrides(command)
         task, members = args["dataset"].split("/")[1], args["algo"].split(",")
         group = "contractive" if members[0].startswith("cdp") else "baselines"
+        if task == "can" and members == ["cdp_dit"]:
+            group = "contractive_gamma0.01"
+        expected = {"baselines": None, "contractive": gamma[task], "contractive_gamma0.01": "0.01"}[group]
         assert command[:3] == ["python", "examples/imitation/dbc_cdp.py", "-m"]
         assert args["hydra.sweep.dir"] == f"{out}/{task}/full/{group}" and args["seed"] == "0,1,2"
         assert (args["logger.eval_iter"], args["logger.eval_episodes"]) == ("2500", "20")
-        assert args.get("contraction.coef") == (gamma[task] if group == "contractive" else None)
+        assert args.get("contraction.coef") == expected
         for algo in members:
             cfg = composed("imitation", [a if not a.startswith("algo=") else f"algo={algo}" for a in command])
             assert cfg.algo.name == algo
-            assert float(cfg.contraction.coef) == (float(gamma[task]) if group == "contractive" else 0.0)
+            assert float(cfg.contraction.coef) == (0.0 if expected is None else float(expected))
+    # --gamma overrides CDP-DiT's own gamma too: one contractive multirun per task again
+    _, commands = dry_run("imitation", "baselines", out, "--tasks", "can", "--gamma", "0.1")
+    assert [(overrides(c)["algo"], overrides(c).get("contraction.coef")) for c in commands[:-1]] == [
+        (",".join(plain), None), (",".join(contractive), "0.1")]
     assert table[:4] == ["python", "examples/paper_tables.py", "imitation", str(out)]
     proc, commands = dry_run("imitation", "baselines", out, "--algos", "cdp,dbc", "--tasks", "can", "--gamma", "1.0")
     assert [(overrides(c)["algo"], overrides(c).get("contraction.coef")) for c in commands[:-1]] == [

@@ -43,6 +43,8 @@ METRICS = {  # column title: logged metric
 }
 #: what ``--curves`` draws over training: the score (the first one logged) and the diffusion loss
 CURVES = ("eval/normalized_score", "eval/success_rate", "train/loss_diffusion")
+#: the contraction settings of a run without the term (gamma 0): shown as "-", never a reason to split groups
+NO_TERM = "-"
 # settings that never split groups (the algorithm splits them by its name; the rest of its algo node follows it)
 IGNORED = ("seed", "resume", "logger.", "compile.", "network.device", "network.num_threads", "env.serial",
            "replay_buffer.root", *(f"algo.{f.name}" for f in fields(AlgoSpec) if f.name != "name"))
@@ -71,6 +73,8 @@ def run_record(run_dir: Path, last: int) -> dict:
     config["contraction.coef"] = float(config["contraction.coef"])  # `=0` and `=0.0` are one group
     for f in fields(ContractionConfig):  # a field added since the run (e.g. amortise): the default it ran with
         config.setdefault(f"contraction.{f.name}", f.default)
+        if config["contraction.coef"] == 0 and f.name != "coef":  # no term: its settings split no group
+            config[f"contraction.{f.name}"] = NO_TERM
     scalars = read_scalars(run_dir)
     values = {}
     for title, name in METRICS.items():
@@ -123,7 +127,7 @@ def group_records(records: list[dict], drop_followers: bool = False) -> tuple[li
     """
     keys = sorted({key for r in records for key in r["config"]})
     varying = [key for key in keys
-               if len({repr(r["config"].get(key)) for r in records}) > 1
+               if len({repr(r["config"].get(key)) for r in records if r["config"].get(key) != NO_TERM}) > 1
                and not any(key == k or (k.endswith(".") and key.startswith(k)) for k in IGNORED)]
     always = ["dataset", "contraction.coef"]
     if drop_followers:

@@ -14,3 +14,6 @@ algo:                     # what the row is (torchrl_cdp.runs.AlgoSpec; every fi
 contraction:
   coef: 0.01              # gamma. The paper's Table 5: low-dim lift/can/square/transport 0.01/0.1/1.0/0.1,
                           # image lift/can 0.01/0.001
+optim:
+  lr: 3.0e-3              # the CPU demo's recipe (docs/recipe.md, "Imitation"): scripted PickPlaceCan DBC 0.53 / CDP 0.52
+                          # (3 seeds, 2500 steps) against 0.18 / 0.25 with DBC's 1e-3; sota-check runs 1e-3
