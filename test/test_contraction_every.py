@@ -230,3 +230,12 @@ def test_offline_losses_reuse_the_gradient(monkeypatch, make):
     assert len(calls) == 1
     for r, p, c in zip(*grads, cached):
         torch.testing.assert_close(r - p, torch.zeros_like(r) if c is None else c)
+
+
+def test_reuse_with_a_frozen_actor_adds_nothing():
+    loss = DBCLoss(_actor(), contraction=ContractionConfig(coef=0.5, every=2, amortise="reuse"))
+    for p in loss.parameters():
+        p.requires_grad_(False)
+    outs = [loss(_batch()) for _ in range(3)]
+    assert all(not o["loss_contraction"].requires_grad for o in outs)
+    torch.testing.assert_close(outs[1]["loss_contraction"], outs[0]["loss_contraction"])  # the cached value

@@ -215,7 +215,8 @@ def _reused_term(clock: ContractionClock, fresh: torch.Tensor | None) -> torch.T
     leaves = clock.leaves()
     if fresh is not None:
         # the penalty shares the encoder's graph with the diffusion loss: keep it for the caller's backward
-        grads = torch.autograd.grad(fresh, leaves, retain_graph=True, allow_unused=True)
+        grads = (torch.autograd.grad(fresh, leaves, retain_graph=True, allow_unused=True)
+                 if fresh.requires_grad and leaves else [None] * len(leaves))  # frozen actor: nothing to reuse
         clock.grads, clock.value = [None if g is None else g.detach() for g in grads], fresh.detach()
     if len(clock.grads) != len(leaves):
         raise RuntimeError(f"the actor has {len(leaves)} parameter tensors, the reused contraction gradient "
