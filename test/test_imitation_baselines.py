@@ -150,7 +150,13 @@ def test_contraction_presets_keep_the_imitation_settings_and_the_rows_gamma(pres
     for algo, gamma in (("cdp", 0.01), ("cdp_unet", 0.01), ("dbc_dit", 0.0)):
         contraction = ContractionConfig.from_dict(compose_config([f"algo={algo}", f"contraction={preset}"]).contraction)
         assert contraction.type == kind and contraction.coef == (0.0 if preset == "none" else gamma)
-        assert (contraction.time_fraction, contraction.batch_size) == (1.0, 64)  # every diffusion time; CPU cost
+        assert (contraction.time_fraction, contraction.batch_size) == (0.1, 64)  # the late 10%; CPU cost
+
+
+def test_the_mlp_rows_train_at_the_recipe_rate_the_others_at_their_own():
+    # docs/recipe.md, "Imitation": 3e-3 for cdp / dbc (measured); the other rows keep theirs (not measured at 3e-3)
+    rates = {algo: compose_config([f"algo={algo}"]).optim.lr for algo in ("cdp", "dbc", "dbc_dit", "dp_unet", "bc_gmm")}
+    assert rates == {"cdp": 3e-3, "dbc": 3e-3, "dbc_dit": 1e-3, "dp_unet": 1e-3, "bc_gmm": 1e-4}
 
 
 def test_command_line_overrides_beat_the_algo_files():
