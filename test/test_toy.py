@@ -87,3 +87,24 @@ def test_recipe_options_reach_the_run():
     assert [h["step"] for h in res.history] == [2, 4]
     assert all(0 < h["within_mode_spread"] < 2 and 0 <= h["min_mode_share"] <= 0.25 for h in res.history)
     assert res.actor.prediction == "sample"
+
+
+def test_toy_contraction_fields_are_the_contraction_config():
+    """Every ``contraction_*`` field of ``ToyRunConfig`` is a ``ContractionConfig`` field with the same default,
+    and a run's settings reach the loss as one ``ContractionConfig`` (a bad value fails as the config's)."""
+    from dataclasses import fields
+
+    from torchrl_cdp.contraction import ContractionConfig
+
+    base = ContractionConfig()
+    cfg = ToyRunConfig()
+    assert cfg.contraction == base
+    toy_fields = [f.name for f in fields(ToyRunConfig) if f.name.startswith("contraction_")]
+    assert len(toy_fields) == 8
+    cfg = ToyRunConfig(contraction_coef=2.0, contraction_type="step_map", contraction_threshold=0.2,
+                       contraction_time_fraction=0.5, contraction_batch_size=8, contraction_power_iterations=2,
+                       contraction_every=4, contraction_amortise="reuse")
+    assert cfg.contraction == ContractionConfig(coef=2.0, type="step_map", threshold=0.2, time_fraction=0.5,
+                                                batch_size=8, num_power_iterations=2, every=4, amortise="reuse")
+    with pytest.raises(ValueError, match="amortise"):
+        ToyRunConfig(contraction_amortise="sometimes").contraction

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import torch
 from tensordict import TensorDict
@@ -25,6 +25,7 @@ from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from .contraction.diagnostics import actor_sensitivity, lambda_profile, mode_statistics
+from .contraction.config import ContractionConfig
 from .contraction.losses import DEFAULT_CONTRACTION_TYPE
 from .modules.actor import ContractiveDiffusionActor
 from .objectives.dbc import DBCLoss
@@ -112,6 +113,19 @@ class ToyRunConfig:
     snapshot_steps: tuple = ()
     mixture: ToyMixture = field(default_factory=ToyMixture)
 
+    @property
+    def contraction(self) -> ContractionConfig:
+        """The run's ``contraction_*`` fields as the :class:`ContractionConfig` the loss gets (the flat fields
+        stay because every study's results file records them by these names)."""
+        return ContractionConfig(**{_contraction_field(f.name): getattr(self, f.name)
+                                    for f in fields(self) if f.name.startswith("contraction_")})
+
+
+def _contraction_field(name: str) -> str:
+    """``ToyRunConfig``'s ``contraction_<x>`` -> ``ContractionConfig``'s field name."""
+    name = name.removeprefix("contraction_")
+    return "num_power_iterations" if name == "power_iterations" else name
+
 
 @dataclass
 class ToyResult:
@@ -182,12 +196,7 @@ def train_toy(cfg: ToyRunConfig, progress: bool = False) -> ToyResult:
     torch.manual_seed(cfg.seed)
     buffer = make_toy_buffer(cfg.mixture, cfg.dataset_size, cfg.batch_size, seed=cfg.seed)
     actor = make_toy_actor(cfg)
-    loss_fn = DBCLoss(actor, contraction=dict(coef=cfg.contraction_coef, type=cfg.contraction_type,
-                                              threshold=cfg.contraction_threshold,
-                                              time_fraction=cfg.contraction_time_fraction,
-                                              batch_size=cfg.contraction_batch_size,
-                                              num_power_iterations=cfg.contraction_power_iterations,
-                                              every=cfg.contraction_every, amortise=cfg.contraction_amortise),
+    loss_fn = DBCLoss(actor, contraction=cfg.contraction,
                       time_distribution=cfg.time_distribution, loss_weighting=cfg.loss_weighting)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr)
     if cfg.lr_schedule not in ("constant", "cosine"):

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_cdp.contraction import PENALTIES, SAMPLER_PENALTIES, SOLVER_SWAP_GRID, evaluate_solver_swap
+from torchrl_cdp.contraction import AMORTISE_MODES, PENALTIES, SAMPLER_PENALTIES, SOLVER_SWAP_GRID, evaluate_solver_swap
 from torchrl_cdp.toy import ToyMixture, ToyRunConfig, evaluate_toy, train_toy
 
 METRICS = ("sensitivity", "within_mode_spread", "min_mode_share", "centre_error", "distance", "step_ms")
@@ -65,7 +65,7 @@ def parse_args(argv=None):
                    help="penalise only this many samples per step (the other types; reported as TYPE/nN)")
     p.add_argument("--every", type=int, default=1,
                    help="amortised term: on one step in this many, weighted by it (reported as TYPE/eN when not 1)")
-    p.add_argument("--amortise", choices=("weight", "reuse"), default="weight",
+    p.add_argument("--amortise", choices=AMORTISE_MODES, default="weight",
                    help="with --every: weight the term by it (lazy regularisation) or reuse its gradient on the "
                         "skipped steps (reported as TYPE/rN)")
     p.add_argument("--swap-samples", type=int, default=256, help="samples per state in the solver-swap evaluation")

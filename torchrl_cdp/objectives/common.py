@@ -173,7 +173,8 @@ class ContractionClock:
 
     With ``amortise="reuse"`` the clock also keeps the penalty's last gradient, one tensor per parameter of
     ``params`` (the loss's actor parameters, a TensorDict or a sequence of tensors), which the skipped calls
-    add again.
+    add again. The parameter tensors are listed at each call that computes the term and kept with its
+    gradient, so they must be updated in place (optimisers and ``load_state_dict`` do) between such calls.
 
     Examples:
         >>> from torchrl_cdp.contraction import ContractionConfig
@@ -188,6 +189,7 @@ class ContractionClock:
         self.params = params
         self.grads: list[torch.Tensor | None] | None = None  # amortise="reuse": the last penalty gradient
         self.value: torch.Tensor | None = None  # ... and the weighted penalty it came from
+        self.grad_leaves: list[torch.Tensor] | None = None  # ... and the parameter tensors it belongs to
 
     def due(self, config: ContractionConfig) -> bool:
         if config.every == 1 or not torch.is_grad_enabled():
@@ -212,15 +214,15 @@ def _reused_term(clock: ContractionClock, fresh: torch.Tensor | None) -> torch.T
     """``amortise="reuse"``: a scalar whose value is the last computed weighted penalty and whose gradient
     with respect to the actor's parameters is that penalty's gradient (computed now from ``fresh`` if
     given, else the cached one): ``value + s - s.detach()`` with ``s = sum_p <p, g_p>``."""
-    leaves = clock.leaves()
     if fresh is not None:
+        # the leaves are listed once per computed term and kept with its gradient (the skipped calls reuse both)
+        leaves = clock.leaves()
         # the penalty shares the encoder's graph with the diffusion loss: keep it for the caller's backward
         grads = (torch.autograd.grad(fresh, leaves, retain_graph=True, allow_unused=True)
                  if fresh.requires_grad and leaves else [None] * len(leaves))  # frozen actor: nothing to reuse
         clock.grads, clock.value = [None if g is None else g.detach() for g in grads], fresh.detach()
-    if len(clock.grads) != len(leaves):
-        raise RuntimeError(f"the actor has {len(leaves)} parameter tensors, the reused contraction gradient "
-                           f"{len(clock.grads)}: the parameters changed since it was computed")
+        clock.grad_leaves = leaves
+    leaves = clock.grad_leaves
     pairs = [(p, g) for p, g in zip(leaves, clock.grads) if g is not None]
     if not pairs:
         return clock.value
