@@ -179,7 +179,8 @@ def build_edp(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_s
     loss = EDPLoss(actor, qvalue, eta=cfg.loss.eta, action_approximation=cfg.loss.action_approximation,
                    max_q_backup=cfg.loss.max_q_backup, contraction=contraction,
                    time_distribution=cfg.loss.get("time_distribution", "uniform"),
-                   loss_weighting=cfg.loss.get("loss_weighting", "none"))
+                   loss_weighting=cfg.loss.get("loss_weighting", "none"),
+                   check_values=False)  # the replay buffer checked every value at load (check_transitions)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     policy = QSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.network.num_candidates,
                                        temperature=cfg.network.weight_temperature,
@@ -199,7 +200,8 @@ def build_idql(cfg, contraction: ContractionConfig, obs_dim, action_dim, action_
                                num_layers=cfg.idql.value_num_layers).to(device)
     loss = IDQLLoss(actor, qvalue, value, expectile=cfg.idql.expectile, contraction=contraction,
                     time_distribution=cfg.loss.get("time_distribution", "uniform"),
-                    loss_weighting=cfg.loss.get("loss_weighting", "none"))
+                    loss_weighting=cfg.loss.get("loss_weighting", "none"),
+                    check_values=False)  # as above
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.loss.gamma)
     policy = IDQLSelectionActor.from_loss(loss, use_target=True, num_candidates=cfg.idql.num_candidates,
                                           weighting=cfg.idql.weighting, temperature=cfg.idql.temperature)

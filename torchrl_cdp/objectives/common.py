@@ -25,7 +25,7 @@ def _check_finite(name, x):
 
 
 def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | TensorDictBase | None, *,
-                   time_distribution="uniform", loss_weighting: str = "none"):
+                   time_distribution="uniform", loss_weighting: str = "none", check_values: bool = True):
     """Per-sample denoising loss of ``actor`` on a batch: MSE on the noise (``prediction="epsilon"``)
     or on the clean action (``"sample"``), averaged over action dimensions. ``observation`` is a
     tensor or, for an actor with a TensorDict-reading ``observation_encoder``, a TensorDict; it is
@@ -36,14 +36,18 @@ def diffusion_loss(actor, action: torch.Tensor, observation: torch.Tensor | Tens
     ``"lognormal:m,s"``) and ``loss_weighting`` rescales each sample's MSE (``"none"``, ``"min_snr:g"``);
     see :mod:`torchrl_cdp.diffusion.training_times` and docs/recipe.md for what they measured.
 
+    ``check_values=False`` skips the NaN / inf checks of the action and the observation (each one reads a
+    value on the host, a synchronisation on an accelerator): for data already checked when it was loaded.
+
     Returns ``(loss [B], flat action [B, D], noise, t [B], cond)``; the contraction term reuses them.
     """
     flat, batch = actor._flat_action(action)
     if flat.shape[0] == 0:
         raise ValueError(f"empty batch: action has shape {tuple(action.shape)}; the loss needs at least one sample")
-    _check_finite("action", flat)
-    if observation is not None:
-        _check_finite("observation", observation)
+    if check_values:
+        _check_finite("action", flat)
+        if observation is not None:
+            _check_finite("observation", observation)
     cond, obs_batch = actor.encode(observation)
     if cond is not None and cond.shape[0] != flat.shape[0]:
         raise ValueError(f"observation batch {tuple(obs_batch)} does not match action batch {tuple(batch)}")

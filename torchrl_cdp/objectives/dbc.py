@@ -28,6 +28,9 @@ class DBCLoss(LossModule):
         time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
             ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
         loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
+        check_values: check every batch for NaN / inf values (default ``True``); ``False`` skips those checks
+            (each reads a value on the host, a synchronisation per step on an accelerator), for data checked
+            once at load time, as the package's replay buffers do. Shapes and keys are checked either way.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks in the input are honoured
             as in every TorchRL loss (:attr:`loss_mask_key`).
 
@@ -74,13 +77,16 @@ class DBCLoss(LossModule):
     out_keys = ["loss_diffusion", "loss_contraction", "lambda_max", "contraction_violation"]
 
     def __init__(self, actor_network, *, contraction: ContractionConfig | dict | None = None, reduction: str = "mean",
-                 time_distribution: str = "uniform", loss_weighting: str = "none"):
+                 time_distribution: str = "uniform", loss_weighting: str = "none",
+                 check_values: bool = True):
         self._in_keys = None
         super().__init__()
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         self.contraction = ContractionConfig.coerce(contraction)
-        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
+        self.check_values = bool(check_values)
+        self.diffusion_options = {**diffusion_options(time_distribution, loss_weighting),
+                                  "check_values": self.check_values}
         self.convert_to_functional(actor_network, "actor_network")
         # contraction.every > 1: which calls compute the term (and, amortise='reuse', its last gradient)
         self._contraction_clock = ContractionClock(self.actor_network_params)

@@ -86,6 +86,9 @@ class EDPLoss(LossModule):
         time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
             ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
         loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
+        check_values: check every batch for NaN / inf values (default ``True``); ``False`` skips those checks
+            (each reads a value on the host, a synchronisation per step on an accelerator), for data checked
+            once at load time, as the package's replay buffers do. Shapes and keys are checked either way.
         max_q_backup: take the maximum over ``num_target_actions`` next actions (AntMaze).
         num_target_actions: ``a'`` drawn per next state; default 10 with ``max_q_backup``, else 1.
         loss_function: critic distance, ``"l2"`` (default, EDP's MSE), ``"l1"`` or ``"smooth_l1"``.
@@ -185,7 +188,7 @@ class EDPLoss(LossModule):
                  loss_function: str = "l2", priority_key: str | None = None, separate_losses: bool = False,
                  reduction: str = "mean", deactivate_vmap: bool = False,
                  use_prioritized_weights: str | bool = "auto", time_distribution: str = "uniform",
-                 loss_weighting: str = "none"):
+                 loss_weighting: str = "none", check_values: bool = True):
         self._in_keys = None
         super().__init__()
         for attr in ("sample", "x0_from_condition", "action_shape", "schedule"):
@@ -209,7 +212,9 @@ class EDPLoss(LossModule):
             raise ValueError(f"qvalue_network takes actions of size {q_action_dim} but the actor's actions have "
                              f"shape {actor_network.action_shape} (size {actor_network.action_numel})")
         self.contraction = ContractionConfig.coerce(contraction)
-        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
+        self.check_values = bool(check_values)
+        self.diffusion_options = {**diffusion_options(time_distribution, loss_weighting),
+                                  "check_values": self.check_values}
         self._set_deprecated_ctor_keys(priority=priority_key)
         self.use_prioritized_weights = use_prioritized_weights
         self.deactivate_vmap = deactivate_vmap
@@ -321,8 +326,9 @@ class EDPLoss(LossModule):
         for key in (("next", keys.done), ("next", keys.terminated)):
             if tensordict.get(key).dtype != torch.bool:
                 raise ValueError(f"{key} must be torch.bool, got {tensordict.get(key).dtype}")
-        for key in (("next", keys.reward), ("next", keys.observation)):
-            _check_finite(str(key), tensordict.get(key))
+        if self.check_values:
+            for key in (("next", keys.reward), ("next", keys.observation)):
+                _check_finite(str(key), tensordict.get(key))
 
     def _q_values(self, tensordict: TensorDictBase, action: torch.Tensor, params) -> torch.Tensor:
         """``[E, *batch]`` values of every ensemble member at the observations of ``tensordict`` and ``action``."""

@@ -72,6 +72,9 @@ class IDQLLoss(IQLLoss):
         time_distribution: training times of the denoising loss, ``"uniform"`` (default), ``"power:k"``,
             ``"logsnr"`` or ``"lognormal:m,s"`` (:mod:`torchrl_cdp.diffusion.training_times`, docs/recipe.md).
         loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
+        check_values: check every batch for NaN / inf values (default ``True``); ``False`` skips those checks
+            (each reads a value on the host, a synchronisation per step on an accelerator), for data checked
+            once at load time, as the package's replay buffers do. Shapes and keys are checked either way.
         separate_losses: parameters the critic shares with the actor are trained by the actor loss only.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks (:attr:`loss_mask_key`) are
             honoured as in every TorchRL loss.
@@ -150,7 +153,7 @@ class IDQLLoss(IQLLoss):
                  expectile: float = 0.7, loss_function: str = "l2",
                  contraction: ContractionConfig | dict | None = None, separate_losses: bool = False,
                  reduction: str = "mean", deactivate_vmap: bool = False, time_distribution: str = "uniform",
-                 loss_weighting: str = "none"):
+                 loss_weighting: str = "none", check_values: bool = True):
         for attr in ("sample", "encode", "action_shape", "schedule"):
             if not hasattr(actor_network, attr):
                 raise TypeError(f"actor_network must be a ContractiveDiffusionActor (missing {attr!r}), "
@@ -176,7 +179,9 @@ class IDQLLoss(IQLLoss):
         self.contraction = contraction
         # contraction.every > 1: which calls compute the term (and, amortise='reuse', its last gradient)
         self._contraction_clock = ContractionClock(self.actor_network_params)
-        self.diffusion_options = diffusion_options(time_distribution, loss_weighting)
+        self.check_values = bool(check_values)
+        self.diffusion_options = {**diffusion_options(time_distribution, loss_weighting),
+                                  "check_values": self.check_values}
         del self.temperature  # IQL's advantage-weighting temperature: IDQL's actor loss has none
 
     def convert_to_functional(self, module, module_name, expand_dim=None, create_target_params=False,
@@ -224,9 +229,10 @@ class IDQLLoss(IQLLoss):
         for key in (("next", keys.done), ("next", keys.terminated)):
             if tensordict.get(key).dtype != torch.bool:
                 raise ValueError(f"{key} must be torch.bool, got {tensordict.get(key).dtype}")
-        _check_finite(str(("next", keys.reward)), tensordict.get(("next", keys.reward)))
-        for key in self.value_network.in_keys:
-            _check_finite(str(("next", key)), tensordict.get(("next", key)))
+        if self.check_values:
+            _check_finite(str(("next", keys.reward)), tensordict.get(("next", keys.reward)))
+            for key in self.value_network.in_keys:
+                _check_finite(str(("next", key)), tensordict.get(("next", key)))
 
     # --- losses --------------------------------------------------------------------------------
 
