@@ -8,26 +8,13 @@ scores land in the run's logs as eval/swap_<solver>_<steps>_normalized_score (an
 import sys
 from pathlib import Path
 
-from torchrl_cdp.contraction import SOLVER_SWAP_GRID
-
 sys.path.insert(0, str(Path(__file__).parent))
 import patch  # noqa: E402
 
 
 def swap(original, agent, env, cfg, step, ref, diagnostic_obs, metrics):
-    actor = agent.diffusion_actor
-    saved = (actor.solver, actor.num_steps)
-    try:
-        for solver, num_steps in SOLVER_SWAP_GRID:
-            actor.solver, actor.num_steps = solver, num_steps
-            extra = original(agent, env, cfg, step, ref, diagnostic_obs)
-            name = f"eval/swap_{solver}_{num_steps}"
-            metrics[f"{name}_normalized_score"] = extra["eval/normalized_score"]
-            if "eval/sampler_sensitivity" in extra:
-                metrics[f"{name}_sensitivity"] = extra["eval/sampler_sensitivity"]
-            print(f"swap {solver} {num_steps}: {extra['eval/normalized_score']:.1f}", flush=True)
-    finally:
-        actor.solver, actor.num_steps = saved
+    patch.swap_samplers(agent.diffusion_actor, lambda: original(agent, env, cfg, step, ref, diagnostic_obs),
+                        "normalized_score", metrics)
 
 
 def main():

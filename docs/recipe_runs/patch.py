@@ -28,19 +28,26 @@ def apply(time_distribution=None, loss_weighting=None):
 
 
 OFFLINE_EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "offline_rl" / "edp_cdp.py"
+IMITATION_EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "imitation" / "dbc_cdp.py"
 
 
-def load_offline_example():
-    """examples/offline_rl/edp_cdp.py as a module (its Hydra main not run)."""
-    spec = importlib.util.spec_from_file_location("edp_cdp_example", OFFLINE_EXAMPLE)
+def load_example(path: Path):
+    """An example script as a module (its Hydra main not run)."""
+    spec = importlib.util.spec_from_file_location(f"{path.stem}_example", path)
     mod = importlib.util.module_from_spec(spec)
-    sys.argv[0] = str(OFFLINE_EXAMPLE)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    sys.argv[0] = str(path)
     spec.loader.exec_module(mod)
     return mod
 
 
-def run_offline_example(mod, evaluate):
-    """Run the example's Hydra main (command-line overrides from sys.argv) with ``evaluate`` in place of its own."""
+def load_offline_example():
+    """examples/offline_rl/edp_cdp.py as a module (its Hydra main not run)."""
+    return load_example(OFFLINE_EXAMPLE)
+
+
+def run_example(mod, evaluate):
+    """Run an example's Hydra main (command-line overrides from sys.argv) with ``evaluate`` in place of its own."""
     mod.evaluate = evaluate
     inner = mod.main
     while hasattr(inner, "__wrapped__"):
@@ -62,4 +69,24 @@ def run_with_extra_evaluation(extra, *, last_only=False):
             extra(original, agent, env, cfg, step, ref, diagnostic_obs, metrics)
         return metrics
 
-    run_offline_example(mod, evaluate)
+    run_example(mod, evaluate)
+
+
+def swap_samplers(actor, evaluate_once, score, metrics):
+    """Evaluate with every sampler of ``SOLVER_SWAP_GRID`` (``actor.solver`` / ``num_steps`` set in turn, restored
+    after): ``evaluate_once()`` returns the evaluation's metrics, whose ``eval/<score>`` and sampler sensitivity
+    land in ``metrics`` as ``eval/swap_<solver>_<steps>_<score>`` and ``..._sensitivity``."""
+    from torchrl_cdp.contraction import SOLVER_SWAP_GRID
+
+    saved = (actor.solver, actor.num_steps)
+    try:
+        for solver, num_steps in SOLVER_SWAP_GRID:
+            actor.solver, actor.num_steps = solver, num_steps
+            extra = evaluate_once()
+            name = f"eval/swap_{solver}_{num_steps}"
+            metrics[f"{name}_{score}"] = extra[f"eval/{score}"]
+            if "eval/sampler_sensitivity" in extra:
+                metrics[f"{name}_sensitivity"] = extra["eval/sampler_sensitivity"]
+            print(f"swap {solver} {num_steps}: {score} {extra[f'eval/{score}']:.3f}", flush=True)
+    finally:
+        actor.solver, actor.num_steps = saved

@@ -1,6 +1,6 @@
 """Figures and tables of docs/recipe.md from the committed run logs in docs/recipe_runs/.
 
-    python docs/recipe_runs/plot.py      # writes docs/recipe_runs/{toy_curves,offline_curves,offline_lr_curves,offline_swap}.png
+    python docs/recipe_runs/plot.py      # writes docs/recipe_runs/{toy_curves,offline_curves,offline_lr_curves,offline_swap,imitation_swap}.png
 """
 import csv
 import json
@@ -102,15 +102,16 @@ def offline_lr_curves():
 
 
 
-def offline_swap():
-    """PointMaze solver swap (docs/recipe_runs/offline_swap/<run>/): a table on stdout and offline_swap.png."""
-    root = HERE / "offline_swap"
+def _swap(folder, groups, metric, ylabel, title, png, fmt="{:.1f}"):
+    """A solver-swap folder (``<folder>/<prefix>_s<seed>/swap_<solver>_<steps>_<metric>.csv``, the last value of
+    each): a markdown table (mean over seeds, min-max) on stdout and a figure of every seed and the mean."""
+    root = HERE / folder
     if not root.exists():
         return ""
     scores = {}
-    for prefix, label in (("sw_edp", "EDP"), ("sw_cdp", "CDP (`frobenius_x0`, gamma 0.1)")):
+    for prefix, label in groups:
         runs = sorted(root.glob(f"{prefix}_s*"))
-        scores[label] = [[read_scalar(r / f"swap_{sv}_{n}_normalized_score.csv")[-1][1] for sv, n in SWAP] for r in runs]
+        scores[label] = [[read_scalar(r / f"swap_{sv}_{n}_{metric}.csv")[-1][1] for sv, n in SWAP] for r in runs]
     lines = ["| algorithm | seeds | " + " | ".join(f"{sv.replace('dpmsolver++_2m', 'DPM++')} {n}" for sv, n in SWAP)
              + " | range over samplers |", "|---|---|" + "---|" * (len(SWAP) + 1)]
     fig, ax = plt.subplots(figsize=(8, 4))
@@ -118,19 +119,40 @@ def offline_swap():
         means = [sum(r[k] for r in per_run) / len(per_run) for k in range(len(SWAP))]
         spreads = [max(r) - min(r) for r in per_run]
         lines.append(f"| {label} | {len(per_run)} | " + " | ".join(
-            f"{m:.1f} ({min(r[k] for r in per_run):.1f}-{max(r[k] for r in per_run):.1f})" for k, m in enumerate(means))
-            + f" | {sum(spreads) / len(spreads):.1f} (mean over seeds of max - min) |")
+            f"{fmt.format(m)} ({fmt.format(min(r[k] for r in per_run))}-{fmt.format(max(r[k] for r in per_run))})"
+            for k, m in enumerate(means))
+            + f" | {fmt.format(sum(spreads) / len(spreads))} (mean over seeds of max - min) |")
         for r in per_run:
             ax.plot(range(len(SWAP)), r, color=f"C{i}", lw=0.7, alpha=0.5)
         ax.plot(range(len(SWAP)), means, color=f"C{i}", lw=2.2, marker="o", label=f"{label}, mean of {len(per_run)} seeds")
     ax.set_xticks(range(len(SWAP)), [f"{sv.replace('dpmsolver++_2m', 'DPM++')}\n{n}" for sv, n in SWAP], fontsize=8)
-    ax.set(ylabel="normalized score (20 episodes)",
-           title="PointMaze UMaze, trained with DPM++ 15 steps, sampled with each (thin: each seed)")
+    ax.set(ylabel=ylabel, title=title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(HERE / "offline_swap.png", dpi=110)
+    fig.savefig(HERE / png, dpi=110)
     plt.close(fig)
     return "\n".join(lines)
+
+
+def offline_swap():
+    """PointMaze solver swap (docs/recipe_runs/offline_swap/<run>/): a table on stdout and offline_swap.png."""
+    return _swap("offline_swap", (("sw_edp", "EDP"), ("sw_cdp", "CDP (`frobenius_x0`, gamma 0.1)")),
+                 "normalized_score", "normalized score (20 episodes)",
+                 "PointMaze UMaze, trained with DPM++ 15 steps, sampled with each (thin: each seed)", "offline_swap.png")
+
+
+def imitation_swap():
+    """Scripted PickPlaceCan solver swap (docs/recipe_runs/imitation_swap/<run>/): success rate and sensitivity
+    tables on stdout, imitation_swap.png (success rate)."""
+    groups = (("sw_dbc", "DBC"), ("sw_cdp", "CDP (`frobenius_x0`, gamma 0.1, late 10%)"))
+    title = "scripted PickPlaceCan, trained with DPM++ 15 steps, sampled with each (thin: each seed)"
+    success = _swap("imitation_swap", groups, "success_rate", "success rate (20 episodes)", title,
+                    "imitation_swap.png", fmt="{:.3f}")
+    if not success:
+        return ""
+    sensitivity = _swap("imitation_swap", groups, "sensitivity", "sampler sensitivity", title,
+                        "imitation_swap_sensitivity.png", fmt="{:.3f}")
+    return f"success rate\n{success}\n\nsampler sensitivity\n{sensitivity}"
 
 
 def toy_table():
@@ -162,4 +184,5 @@ if __name__ == "__main__":
     offline_curves()
     offline_lr_curves()
     print(offline_swap())
+    print(imitation_swap())
     print(toy_table())
