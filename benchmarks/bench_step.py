@@ -80,9 +80,12 @@ def _contraction_kwargs(loss_cls, settings: dict) -> dict:
 AUTHORS_PENALISED = round(0.1 * HOPPER["batch"])
 
 
-def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None):
+def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None, check_values: bool = False):
     """The update of ``examples/offline_rl/edp_cdp.py`` (EDP, or CDP with the default term; ``batch_size``: the
-    term on that many samples only)."""
+    term on that many samples only). ``check_values=False`` as in the example, whose replay buffer checks every
+    value at load; ``True``: the loss's per-batch NaN / inf checks (the loss's default)."""
+    import inspect
+
     import torch
     from tensordict import TensorDict
     from torchrl.objectives import group_optimizers
@@ -102,8 +105,9 @@ def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None)
     settings = dict(coef=0.1 if contraction else 0.0, time_fraction=0.1)
     if batch_size is not None:
         settings["batch_size"] = batch_size
+    extra = {"check_values": check_values} if "check_values" in inspect.signature(EDPLoss).parameters else {}
     loss = EDPLoss(actor, make_qvalue_network(o, a, hidden_dim=256), eta=1.0,
-                   **_contraction_kwargs(EDPLoss, settings))
+                   **_contraction_kwargs(EDPLoss, settings), **extra)
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
     optimizer = group_optimizers(
@@ -207,6 +211,8 @@ def project_cases() -> dict:
         "edp": lambda: project_edp(False),
         "cdp": lambda: project_edp(True),
         "cdp_26": lambda: project_edp(True, batch_size=AUTHORS_PENALISED),
+        # the loss's default: NaN / inf checks of every batch (a host read each); not in the floor
+        "edp_checked": lambda: project_edp(False, check_values=True),
         "dbc": lambda: project_dbc(None),
         "dbc_contraction": lambda: project_dbc(dict(coef=1.0)),
         "sample_1": lambda: project_sample(1, None),
@@ -399,6 +405,7 @@ def checks_main(times: dict) -> dict:
           TARGETS["contraction_over_base"], False)
     check("project cdp/edp", _ratio(times, ("project", "cdp"), ("project", "edp")),
           TARGETS["contraction_over_base"], False)
+    check("project edp_checked/edp", _ratio(times, ("project", "edp_checked"), ("project", "edp")), None, False)
     return out
 
 
