@@ -17,7 +17,8 @@ of medians.
   the authors' code (``benchmarks/authors_worker.py``), skipped with a message when not given.
 
 ``--section contraction`` times instead the contraction term's settings (batch sub-sampling, power
-iterations, estimator) against the plain DBC step at the D4RL (hopper) and Robomimic sizes.
+iterations, estimator, amortisation) against the plain DBC step at the D4RL (hopper) and Robomimic sizes, and a
+few of them at CDP-Unet's (the imitation example's UNet over 16-step chunks; ``SIZE_SETTINGS``).
 
     python benchmarks/bench_step.py --out benchmarks/results_step.json \\
         --authors-python /work/bench-authors/.venv/bin/python --authors-src /work/bench-authors/src
@@ -138,13 +139,16 @@ def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "re
 
     torch.manual_seed(seed)
     obs_shape = size.get("obs_shape", (size.get("obs_dim"),))
-    actor = ContractiveDiffusionActor(size["action_dim"], obs_shape if len(obs_shape) > 1 else obs_shape[0],
-                                      denoiser_type=denoiser, action_low=-1.0, action_high=1.0)
+    action_shape = tuple(size.get("action_shape", (size.get("action_dim"),)))
+    actor = ContractiveDiffusionActor(action_shape if len(action_shape) > 1 else action_shape[0],
+                                      obs_shape if len(obs_shape) > 1 else obs_shape[0],
+                                      denoiser_type=denoiser, action_low=-1.0, action_high=1.0,
+                                      **size.get("actor_kwargs", {}))
     loss = DBCLoss(actor, **_contraction_kwargs(DBCLoss, contraction or {}))
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)
     g = torch.Generator().manual_seed(seed)
     batch = TensorDict({"observation": torch.randn(size["batch"], *obs_shape, generator=g),
-                        "action": torch.rand(size["batch"], size["action_dim"], generator=g) * 2 - 1},
+                        "action": torch.rand(size["batch"], *action_shape, generator=g) * 2 - 1},
                        [size["batch"]])
     assert math.prod(obs_shape) > 0
 
@@ -233,14 +237,26 @@ CONTRACTION_SETTINGS = {
     "every 4": dict(every=4),
     "every 16": dict(every=16),
     "batch 32, every 4": dict(batch_size=32, every=4),
+    "batch 16, every 4": dict(batch_size=16, every=4),
     "step_map (the default before frobenius_x0)": dict(type="step_map"),
     "chain, batch 16": dict(type="chain", batch_size=16),
     "end_to_end, batch 8, 1 power iteration": dict(type="end_to_end", batch_size=8, num_power_iterations=1),
 }
+#: CDP-Unet at the imitation example's CPU sizes (examples/imitation: algo=cdp_unet on PickPlaceCan low-dim):
+#: observation 2 x 23, 16-step chunks of 7-D actions, batch 256, UNet 32/64/128 (kernel 5, 8 groups, step
+#: embedding 32), cosine schedule, 100 uniform DDPM steps
+CAN_UNET = dict(obs_shape=(2, 23), action_shape=(16, 7), batch=256,
+                actor_kwargs=dict(schedule="cosine", solver="ddpm", num_steps=100, time_spacing="uniform",
+                                  denoiser_kwargs=dict(down_dims=(32, 64, 128), kernel_size=5, n_groups=8,
+                                                       step_embed_dim=32)))
 CONTRACTION_SIZES = {
     "d4rl": (dict(obs_dim=HOPPER["obs_dim"], action_dim=HOPPER["action_dim"], batch=HOPPER["batch"]), "dql_mlp"),
     "robomimic": (LIFT, "residual_mlp"),
+    "unet": (CAN_UNET, "unet"),
 }
+#: the settings timed at a size (default: every one); the UNet's chain forms would cost minutes per step
+SIZE_SETTINGS = {"unet": ("default", "batch 16", "every 4", "batch 32, every 4", "batch 16, every 4",
+                          "matrix_free, 1 power iteration, batch 16", "step_map (the default before frobenius_x0)")}
 
 
 #: an amortised setting (``every = k``) is timed over cycles of k consecutive steps, per step, against the base
@@ -256,10 +272,12 @@ def contraction_cases() -> dict:
     cases = {}
     for size_name, (size, denoiser) in CONTRACTION_SIZES.items():
         cases[f"{size_name}: base"] = lambda size=size, denoiser=denoiser: project_dbc(None, size, denoiser)
-        for k in CYCLES:
+        settings = {name: kwargs for name, kwargs in CONTRACTION_SETTINGS.items()
+                    if name in SIZE_SETTINGS.get(size_name, CONTRACTION_SETTINGS)}
+        for k in sorted({s.get("every", 1) for s in settings.values()} - {1}):
             cases[_base_name(size_name, k)] = lambda size=size, denoiser=denoiser, k=k: project_dbc(
                 None, size, denoiser, cycle=k)
-        for name, kwargs in CONTRACTION_SETTINGS.items():
+        for name, kwargs in settings.items():
             cases[f"{size_name}: {name}"] = lambda kwargs=kwargs, size=size, denoiser=denoiser: project_dbc(
                 dict(coef=1.0, **kwargs), size, denoiser)
     return cases

@@ -56,3 +56,14 @@ def test_an_amortised_setting_is_timed_per_step_against_the_base_over_the_same_c
     assert set(rows) == {"d4rl: base, per step over 4 steps", "d4rl: every 4"}
     check = run["checks"]["d4rl: every 4 / base, per step over 4 steps"]
     assert math.isfinite(check["value"]) and check["value"] > 0
+
+
+def test_the_unet_size_times_chunked_actions_and_only_its_own_settings(tmp_path):
+    bench = _load()
+    names = [c for c in bench.contraction_cases() if c.startswith("unet: ")]
+    assert "unet: chain, batch 16" not in names and "unet: base, per step over 16 steps" not in names
+    assert {"unet: base", "unet: batch 16, every 4", "unet: base, per step over 4 steps"} <= set(names)
+    result = bench.main(["--section", "contraction", "--threads", "1", "--warmup", "0", "--repeats", "1", "--cases",
+                         "unet: base", "unet: batch 16", "--out", str(tmp_path / "u.json")])
+    check = result["runs"][0]["checks"]["unet: batch 16 / base"]
+    assert math.isfinite(check["value"]) and check["value"] > 0
