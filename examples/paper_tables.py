@@ -518,6 +518,11 @@ def main(argv=None) -> int:
         return 2
     score = SCORE[args.mode][0]
     scored = [r for r in records if score in r["values"]]
+    for r in scored:  # trained to the end but the final evaluation not logged (yet): a run still evaluating
+        planned, at = r["config"].get("optim.gradient_steps"), r["last_steps"][score]
+        if isinstance(planned, int) and r["steps"] >= planned > at:
+            warnings.append(f"run {r['dir']}: its last {score} is from step {at} of {planned} (the final "
+                            f"evaluation is missing: still running, or stopped); its cell uses that value")
     if len(scored) < len(records):
         missing = ", ".join(str(r["dir"]) for r in records if score not in r["values"])
         warnings.append(f"{len(records) - len(scored)} run(s) without a logged {score} left out: {missing}")

@@ -287,6 +287,17 @@ def test_wrong_mode_and_missing_scores_are_reported(tmp_path, capsys):
     assert tables(text)[0][1][1] == cell([12.0], 1)
 
 
+def test_a_run_whose_final_evaluation_is_missing_is_reported(tmp_path, capsys):
+    done = metrics(12.0)
+    evaluating = {**metrics(14.0), "eval/normalized_score": [(50, 14.0)]}  # trained to 100, evaluated at 50 only
+    write_run(tmp_path / "done", offline_config("bc", 0), done)
+    write_run(tmp_path / "evaluating", offline_config("bc", 1), evaluating)
+    code, text, err = run_main(["offline", tmp_path, "--metric", "score"], capsys)
+    assert code == 0 and "evaluating: its last normalized score is from step 50 of 100" in err
+    assert "done:" not in err
+    assert tables(text)[0][1][1] == cell([12.0, 14.0], 1)
+
+
 def test_docstring_examples():
     import doctest
 

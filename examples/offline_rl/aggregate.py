@@ -76,14 +76,16 @@ def run_record(run_dir: Path, last: int) -> dict:
         if config["contraction.coef"] == 0 and f.name != "coef":  # no term: its settings split no group
             config[f"contraction.{f.name}"] = NO_TERM
     scalars = read_scalars(run_dir)
-    values = {}
+    values, last_steps = {}, {}
     for title, name in METRICS.items():
         rows = scalars.get(name)
         if rows:
             values[title] = float(np.mean([value for _, value in rows[-last:]]))
+            last_steps[title] = rows[-1][0]
     steps = max((rows[-1][0] for rows in scalars.values() if rows), default=0)
     curves = {name: list(scalars[name]) for name in CURVES if scalars.get(name)}
-    return {"dir": run_dir, "config": config, "values": values, "steps": steps, "curves": curves}
+    return {"dir": run_dir, "config": config, "values": values, "last_steps": last_steps, "steps": steps,
+            "curves": curves}
 
 
 def fmt(values: list[float]) -> str:
