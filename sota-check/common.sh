@@ -67,8 +67,8 @@ algo_overrides() {
     cdp) ALGO_ARGS=(algo=cdp "contraction.coef=$2" "${edp[@]}") ;;
     edp) ALGO_ARGS=(algo=edp "${edp[@]}") ;;
     dql) ALGO_ARGS=(algo=dql network.hidden_dim=256 network.critic_hidden_dim=256 loss.ema_every=5 "${TASK_DQL[@]}") ;;
-    idql) ALGO_ARGS=(algo=idql network.hidden_dim=256 network.critic_hidden_dim=256 idql.value_hidden_dim=256
-                     "${TASK_IDQL[@]}") ;;
+    idql) ALGO_ARGS=(algo=idql network.prediction=epsilon network.hidden_dim=256 network.critic_hidden_dim=256
+                     idql.value_hidden_dim=256 "${TASK_IDQL[@]}") ;;  # the paper's epsilon (the CPU demo: sample)
     iql) ALGO_ARGS=(algo=iql iql.hidden_dim=256 iql.num_layers=2 "${TASK_IQL[@]}") ;;
     bc) ALGO_ARGS=(algo=bc bc.hidden_dim=256 bc.num_layers=2) ;;
     *) echo "unknown algo $1 in ALGOS=${ALGOS:-} (expected a comma list of bc, iql, dql, edp, idql, cdp)" >&2

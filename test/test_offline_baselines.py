@@ -136,7 +136,8 @@ def test_algo_switch_builds_each_rows_loss_and_policy(algo):
         assert actor.schedule.beta_max == 10.0
     if algo in ("edp", "cdp"):
         assert agent.loss.action_approximation is True and agent.diffusion_actor.solver == "dpmsolver++_2m"
-    if algo == "idql":
+    if algo == "idql":  # the CPU recipe: clean-action prediction, actor lr 3e-3 (sota-check: the paper's epsilon)
+        assert agent.diffusion_actor.prediction == "sample" and cfg.optim.actor_lr == 3e-3
         assert agent.loss.expectile == cfg.idql.expectile and agent.policy.weighting == "expectile"
         assert agent.policy.num_candidates == cfg.idql.num_candidates
     if algo == "iql":

@@ -222,3 +222,14 @@ def test_run_all_selects_task_families_and_reports_unknown_tasks():
     assert proc.returncode == 1
     assert "unknown task lift_lowdim_unet (no run_edp_cdp_lift_lowdim_unet.sh or run_dbc_cdp_lift_lowdim_unet.sh" \
         in proc.stderr
+
+
+def test_the_idql_row_runs_the_papers_epsilon_and_learning_rate():
+    # the CPU demo's idql.yaml predicts the clean action at 3e-3; sota-check runs the paper's IDQL
+    proc = subprocess.run(["bash", str(SOTA / "run_edp_cdp_hopper_medium.sh")], capture_output=True, text=True,
+                          timeout=60, env={**os.environ, "DRY_RUN": "1", "D4RL_DIR": "/data/d4rl", "OUT": "/tmp/out",
+                                           "ALGOS": "idql"})
+    assert proc.returncode == 0, proc.stderr
+    (line,) = proc.stdout.splitlines()
+    args = dict(arg.split("=", 1) for arg in line.split() if "=" in arg)
+    assert (args["algo"], args["network.prediction"], args["optim.actor_lr"]) == ("idql", "epsilon", "3e-4")
