@@ -42,7 +42,7 @@ replay_buffer:
 optim:
   gradient_steps: 3000
   actor_lr: 1.0e-3        # EDP: 3e-4; the actor of every algo, decaying with a cosine to 0 at gradient_steps;
-                          # algo=cdp and algo=edp set 3e-3 (docs/recipe.md: the CPU demo converges faster)
+                          # algo=cdp, algo=edp and algo=idql set 3e-3 (docs/recipe.md: the CPU demo converges faster)
   critic_lr: 1.0e-3       # EDP: 3e-4; Q (and V of iql, idql); decays as the actor's for EDP / DQL, constant for the
                           # IQL critics (iql, idql), as in IQL
 
