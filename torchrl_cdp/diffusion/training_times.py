@@ -225,8 +225,10 @@ def loss_weight(weighting: tuple[str, float | None], t: torch.Tensor, schedule: 
     return clipped / snr if prediction == "epsilon" else clipped
 
 
-def diffusion_options(time_distribution: str | TimeDistribution = "uniform", loss_weighting: str = "none") -> dict:
-    """The losses' ``time_distribution`` / ``loss_weighting`` keywords checked once (at construction), as
-    keywords of :func:`torchrl_cdp.objectives.diffusion_loss`."""
+def diffusion_options(time_distribution: str | TimeDistribution = "uniform", loss_weighting: str = "none",
+                      check_values: bool = True) -> dict:
+    """The losses' ``time_distribution`` / ``loss_weighting`` / ``check_values`` keywords checked once (at
+    construction), as keywords of :func:`torchrl_cdp.objectives.diffusion_loss`."""
     parse_weighting(loss_weighting)
-    return {"time_distribution": make_time_distribution(time_distribution), "loss_weighting": loss_weighting}
+    return {"time_distribution": make_time_distribution(time_distribution), "loss_weighting": loss_weighting,
+            "check_values": bool(check_values)}

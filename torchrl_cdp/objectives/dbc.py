@@ -30,7 +30,8 @@ class DBCLoss(LossModule):
         loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         check_values: check every batch for NaN / inf values (default ``True``); ``False`` skips those checks
             (each reads a value on the host, a synchronisation per step on an accelerator), for data checked
-            once at load time, as the package's replay buffers do. Shapes and keys are checked either way.
+            once at load time (the D4RL and Minari loaders check every value; the Robomimic loader only the
+            actions). Shapes and keys are checked either way.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks in the input are honoured
             as in every TorchRL loss (:attr:`loss_mask_key`).
 
@@ -84,9 +85,8 @@ class DBCLoss(LossModule):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         self.contraction = ContractionConfig.coerce(contraction)
-        self.check_values = bool(check_values)
-        self.diffusion_options = {**diffusion_options(time_distribution, loss_weighting),
-                                  "check_values": self.check_values}
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting, check_values)
+        self.check_values = self.diffusion_options["check_values"]
         self.convert_to_functional(actor_network, "actor_network")
         # contraction.every > 1: which calls compute the term (and, amortise='reuse', its last gradient)
         self._contraction_clock = ContractionClock(self.actor_network_params)

@@ -88,7 +88,8 @@ class EDPLoss(LossModule):
         loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         check_values: check every batch for NaN / inf values (default ``True``); ``False`` skips those checks
             (each reads a value on the host, a synchronisation per step on an accelerator), for data checked
-            once at load time, as the package's replay buffers do. Shapes and keys are checked either way.
+            once at load time (the D4RL and Minari loaders check every value; the Robomimic loader only the
+            actions). Shapes and keys are checked either way.
         max_q_backup: take the maximum over ``num_target_actions`` next actions (AntMaze).
         num_target_actions: ``a'`` drawn per next state; default 10 with ``max_q_backup``, else 1.
         loss_function: critic distance, ``"l2"`` (default, EDP's MSE), ``"l1"`` or ``"smooth_l1"``.
@@ -212,9 +213,8 @@ class EDPLoss(LossModule):
             raise ValueError(f"qvalue_network takes actions of size {q_action_dim} but the actor's actions have "
                              f"shape {actor_network.action_shape} (size {actor_network.action_numel})")
         self.contraction = ContractionConfig.coerce(contraction)
-        self.check_values = bool(check_values)
-        self.diffusion_options = {**diffusion_options(time_distribution, loss_weighting),
-                                  "check_values": self.check_values}
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting, check_values)
+        self.check_values = self.diffusion_options["check_values"]  # also the transition checks of the loss
         self._set_deprecated_ctor_keys(priority=priority_key)
         self.use_prioritized_weights = use_prioritized_weights
         self.deactivate_vmap = deactivate_vmap

@@ -74,7 +74,8 @@ class IDQLLoss(IQLLoss):
         loss_weighting: per-sample weight of the denoising loss, ``"none"`` (default) or ``"min_snr:g"``.
         check_values: check every batch for NaN / inf values (default ``True``); ``False`` skips those checks
             (each reads a value on the host, a synchronisation per step on an accelerator), for data checked
-            once at load time, as the package's replay buffers do. Shapes and keys are checked either way.
+            once at load time (the D4RL and Minari loaders check every value; the Robomimic loader only the
+            actions). Shapes and keys are checked either way.
         separate_losses: parameters the critic shares with the actor are trained by the actor loss only.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"``; masks (:attr:`loss_mask_key`) are
             honoured as in every TorchRL loss.
@@ -179,9 +180,8 @@ class IDQLLoss(IQLLoss):
         self.contraction = contraction
         # contraction.every > 1: which calls compute the term (and, amortise='reuse', its last gradient)
         self._contraction_clock = ContractionClock(self.actor_network_params)
-        self.check_values = bool(check_values)
-        self.diffusion_options = {**diffusion_options(time_distribution, loss_weighting),
-                                  "check_values": self.check_values}
+        self.diffusion_options = diffusion_options(time_distribution, loss_weighting, check_values)
+        self.check_values = self.diffusion_options["check_values"]  # also the transition checks of the loss
         del self.temperature  # IQL's advantage-weighting temperature: IDQL's actor loss has none
 
     def convert_to_functional(self, module, module_name, expand_dim=None, create_target_params=False,
