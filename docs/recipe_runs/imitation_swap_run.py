@@ -13,11 +13,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 import patch  # noqa: E402
 
 
-def swap(original, policy, env, cfg, step, procs, num_episodes, diagnostic, metrics):
-    patch.swap_samplers(policy.actor, lambda: original(policy, env, cfg, step, procs, num_episodes, diagnostic)[0],
-                        "success_rate", metrics)
-
-
 def main():
     mod = patch.load_example(patch.IMITATION_EXAMPLE)
     original = mod.evaluate
@@ -25,7 +20,9 @@ def main():
     def evaluate(policy, env, cfg, step, procs, num_episodes, diagnostic):
         metrics, episodes = original(policy, env, cfg, step, procs, num_episodes, diagnostic)
         if step == cfg.optim.gradient_steps:
-            swap(original, policy, env, cfg, step, procs, num_episodes, diagnostic, metrics)
+            patch.swap_samplers(policy.actor,
+                                lambda: original(policy, env, cfg, step, procs, num_episodes, diagnostic)[0],
+                                "success_rate", metrics)
         return metrics, episodes
 
     patch.run_example(mod, evaluate)
