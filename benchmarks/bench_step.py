@@ -274,7 +274,7 @@ def contraction_cases() -> dict:
         cases[f"{size_name}: base"] = lambda size=size, denoiser=denoiser: project_dbc(None, size, denoiser)
         settings = {name: kwargs for name, kwargs in CONTRACTION_SETTINGS.items()
                     if name in SIZE_SETTINGS.get(size_name, CONTRACTION_SETTINGS)}
-        for k in sorted({s.get("every", 1) for s in settings.values()} - {1}):
+        for k in (k for k in CYCLES if any(s.get("every", 1) == k for s in settings.values())):
             cases[_base_name(size_name, k)] = lambda size=size, denoiser=denoiser, k=k: project_dbc(
                 None, size, denoiser, cycle=k)
         for name, kwargs in settings.items():
