@@ -81,10 +81,12 @@ def _contraction_kwargs(loss_cls, settings: dict) -> dict:
 AUTHORS_PENALISED = round(0.1 * HOPPER["batch"])
 
 
-def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None, check_values: bool = False):
+def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None, check_values: bool = False,
+                compiled: bool = False):
     """The update of ``examples/offline_rl/edp_cdp.py`` (EDP, or CDP with the default term; ``batch_size``: the
     term on that many samples only). ``check_values=False`` as in the example, whose replay buffer checks every
-    value at load; ``True``: the loss's per-batch NaN / inf checks (the loss's default)."""
+    value at load; ``True``: the loss's per-batch NaN / inf checks (the loss's default). ``compiled``: the actor's
+    backbone and the Q ensemble through ``torch.compile`` (``compile.networks=true`` in the example)."""
     import inspect
 
     import torch
@@ -110,6 +112,9 @@ def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None,
     loss = EDPLoss(actor, make_qvalue_network(o, a, hidden_dim=256), eta=1.0,
                    **_contraction_kwargs(EDPLoss, settings), **extra)
     loss.make_value_estimator(gamma=0.99)
+    if compiled:
+        actor.compile_denoiser()
+        loss.qvalue_network.module.compile_ensemble()
     updater = SoftUpdate(loss, tau=0.005)
     optimizer = group_optimizers(
         torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=3e-4, fused=True),
@@ -127,9 +132,10 @@ def project_edp(contraction: bool, seed: int = 0, batch_size: int | None = None,
 
 
 def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "residual_mlp", seed: int = 0,
-                cycle: int | None = None):
+                cycle: int | None = None, compiled: bool = False):
     """``DBCLoss`` forward, backward, fused Adam (``contraction``: ContractionConfig fields, or None); ``cycle``
-    steps per call (default: the term's ``every``), reported per step."""
+    steps per call (default: the term's ``every``), reported per step; ``compiled``: the backbone through
+    ``torch.compile`` (the contraction term eager)."""
     import math
 
     import torch
@@ -144,6 +150,8 @@ def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "re
                                       obs_shape if len(obs_shape) > 1 else obs_shape[0],
                                       denoiser_type=denoiser, action_low=-1.0, action_high=1.0,
                                       **size.get("actor_kwargs", {}))
+    if compiled:
+        actor.compile_denoiser()
     loss = DBCLoss(actor, **_contraction_kwargs(DBCLoss, contraction or {}))
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)
     g = torch.Generator().manual_seed(seed)
@@ -172,7 +180,7 @@ def project_dbc(contraction: dict | None, size: dict = LIFT, denoiser: str = "re
     return fn
 
 
-def project_sample(states: int, candidates: int | None, seed: int = 0):
+def project_sample(states: int, candidates: int | None, seed: int = 0, compiled: bool = False):
     import torch
 
     from torchrl_cdp import ContractiveDiffusionActor
@@ -180,6 +188,8 @@ def project_sample(states: int, candidates: int | None, seed: int = 0):
     torch.manual_seed(seed)
     actor = ContractiveDiffusionActor(HOPPER["action_dim"], HOPPER["obs_dim"], num_steps=15, prediction="sample",
                                       action_low=-1.0, action_high=1.0).eval()
+    if compiled:
+        actor.compile_denoiser()
     obs = torch.randn(HOPPER["obs_dim"]) if states == 1 else torch.randn(states, HOPPER["obs_dim"])
 
     def fn():
@@ -207,10 +217,38 @@ def floor_cases() -> dict:
                                                       contraction=dbc_contraction),
         "sample_1": lambda: raw_floor.sampler(o, a, 1, 1),
         "sample_10x100": lambda: raw_floor.sampler(o, a, 10, 100),
+        # the same with every plain network call through torch.compile (the contraction term eager)
+        "edp_compiled": lambda: raw_floor.edp_iteration(o, a, b, compiled=True),
+        "cdp_compiled": lambda: raw_floor.edp_iteration(o, a, b, contraction=edp_contraction, compiled=True),
+        "cdp_26_compiled": lambda: raw_floor.edp_iteration(o, a, b, contraction=edp_contraction.replace(
+            batch_size=AUTHORS_PENALISED), compiled=True),
+        "dbc_compiled": lambda: raw_floor.dbc_step(LIFT["obs_shape"], LIFT["action_dim"], LIFT["batch"], compiled=True),
+        "sample_1_compiled": lambda: raw_floor.sampler(o, a, 1, 1, compiled=True),
+        "sample_10x100_compiled": lambda: raw_floor.sampler(o, a, 10, 100, compiled=True),
     }
 
 
+#: the cases timed with ``torch.compile``d networks (``ContractiveDiffusionActor.compile_denoiser``,
+#: ``QValueMLP.compile_ensemble``), each against the eager case of the same name without the suffix
+COMPILED_CASES = ("edp_compiled", "cdp_compiled", "cdp_26_compiled", "dbc_compiled", "sample_1_compiled",
+                  "sample_10x100_compiled")
+
+
 def project_cases() -> dict:
+    from torchrl_cdp import ContractiveDiffusionActor
+
+    compiled = {
+        "edp_compiled": lambda: project_edp(False, compiled=True),
+        "cdp_compiled": lambda: project_edp(True, compiled=True),
+        "cdp_26_compiled": lambda: project_edp(True, batch_size=AUTHORS_PENALISED, compiled=True),
+        "dbc_compiled": lambda: project_dbc(None, compiled=True),
+        "sample_1_compiled": lambda: project_sample(1, None, compiled=True),
+        "sample_10x100_compiled": lambda: project_sample(10, 100, compiled=True),
+    } if hasattr(ContractiveDiffusionActor, "compile_denoiser") else {}  # a baseline checkout from before it
+    return {**compiled, **_eager_project_cases()}
+
+
+def _eager_project_cases() -> dict:
     return {
         "edp": lambda: project_edp(False),
         "cdp": lambda: project_edp(True),
@@ -419,6 +457,19 @@ def checks_main(times: dict) -> dict:
         check(f"authors/project {case}", _ratio(times, ("authors", case), ("project", case)),
               TARGETS["authors_over_project_sampling"], True)
         check(f"project/floor {case}", _ratio(times, ("project", case), ("floor", case)), None, False)
+    # compiled networks: the authors' eager code against the project's compiled case (what a user of either gets),
+    # the floor compiled the same way, and the gain over the project's own eager case
+    for case in COMPILED_CASES:
+        eager = case[: -len("_compiled")]
+        authors = "cdp" if eager == "cdp_26" else eager  # cdp_26: the authors' CDP's amount of Jacobian work
+        iteration = eager in ("edp", "cdp", "cdp_26")
+        target = (TARGETS["authors_over_project_sampling"] if eager.startswith("sample")
+                  else TARGETS["authors_over_project_iteration"] if iteration else None)
+        check(f"authors {authors}/project {case}" if authors != eager else f"authors/project {case}",
+              _ratio(times, ("authors", authors), ("project", case)), target, True)
+        check(f"project/floor {case}", _ratio(times, ("project", case), ("floor", case)),
+              TARGETS["project_over_floor_iteration"] if iteration else None, False)
+        check(f"project {eager}/{case}", _ratio(times, ("project", eager), ("project", case)), None, True)
     check("project dbc_contraction/dbc", _ratio(times, ("project", "dbc_contraction"), ("project", "dbc")),
           TARGETS["contraction_over_base"], False)
     check("project cdp/edp", _ratio(times, ("project", "cdp"), ("project", "edp")),

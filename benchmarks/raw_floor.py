@@ -68,6 +68,11 @@ def _copy(module):
     return target
 
 
+def _compiled(module):
+    """``module``'s calls through ``torch.compile(dynamic=False)``; its parameters stay ``module``'s."""
+    return torch.compile(module, dynamic=False)
+
+
 def _pairs(sources, targets):
     src = [p for m in sources for p in m.parameters()]
     tgt = [p for m in targets for p in m.parameters()]
@@ -76,8 +81,9 @@ def _pairs(sources, targets):
 
 def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, hidden_dim: int = 256,
                   num_steps: int = 15, eta: float = 1.0, gamma: float = 0.99, tau: float = 0.005,
-                  contraction: ContractionConfig | None = None, seed: int = 0):
-    """One raw EDP (or CDP) iteration on a fixed batch: ``fn()`` runs it."""
+                  contraction: ContractionConfig | None = None, seed: int = 0, compiled: bool = False):
+    """One raw EDP (or CDP) iteration on a fixed batch: ``fn()`` runs it. ``compiled``: every network call
+    through ``torch.compile(module, dynamic=False)`` (the contraction term's double backward eager)."""
     torch.manual_seed(seed)
     sched = make_schedule("linear")
     actor = DQLMLPDenoiser(action_dim, obs_dim, hidden_dim=hidden_dim)
@@ -92,6 +98,8 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
     # the contraction term needs the actor's schedule / eps conversion: an actor wrapping this denoiser
     shim = ContractiveDiffusionActor(action_dim, obs_dim, actor, prediction="sample", num_steps=num_steps,
                                      action_low=-1.0, action_high=1.0) if contraction is not None else None
+    if compiled:
+        actor, q1, q2, actor_t, q1_t, q2_t = (_compiled(m) for m in (actor, q1, q2, actor_t, q1_t, q2_t))
     g = torch.Generator().manual_seed(seed)
     obs, next_obs = torch.randn(batch, obs_dim, generator=g), torch.randn(batch, obs_dim, generator=g)
     act = torch.rand(batch, action_dim, generator=g) * 2 - 1
@@ -139,8 +147,9 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
 
 
 def dbc_step(obs_shape=(2, 19), action_dim: int = 7, batch: int = 512, *, denoiser: str = "residual_mlp",
-             lr: float = 3e-4, contraction: ContractionConfig | None = None, seed: int = 0):
-    """One raw DBC step (epsilon prediction, as :class:`~torchrl_cdp.DBCLoss`'s default actor) on a fixed batch."""
+             lr: float = 3e-4, contraction: ContractionConfig | None = None, seed: int = 0, compiled: bool = False):
+    """One raw DBC step (epsilon prediction, as :class:`~torchrl_cdp.DBCLoss`'s default actor) on a fixed batch
+    (``compiled``: the network's plain call through ``torch.compile``, the contraction term eager)."""
     torch.manual_seed(seed)
     sched = make_schedule("linear")
     cond_dim = math.prod(obs_shape)
@@ -148,6 +157,8 @@ def dbc_step(obs_shape=(2, 19), action_dim: int = 7, batch: int = 512, *, denois
     opt = torch.optim.Adam(net.parameters(), lr=lr, fused=True)
     shim = ContractiveDiffusionActor(action_dim, cond_dim, net, action_low=-1.0, action_high=1.0) \
         if contraction is not None else None
+    if compiled:
+        net = _compiled(net)
     g = torch.Generator().manual_seed(seed)
     obs = torch.randn(batch, *obs_shape, generator=g).reshape(batch, cond_dim)
     act = torch.rand(batch, action_dim, generator=g) * 2 - 1
@@ -170,11 +181,13 @@ def dbc_step(obs_shape=(2, 19), action_dim: int = 7, batch: int = 512, *, denois
 
 
 def sampler(obs_dim: int = 11, action_dim: int = 3, states: int = 1, candidates: int = 1, *,
-            num_steps: int = 15, seed: int = 0):
+            num_steps: int = 15, seed: int = 0, compiled: bool = False):
     """``fn()`` draws ``candidates`` actions for each of ``states`` observations (data prediction,
     15 DPM-Solver++(2M) steps), under ``torch.inference_mode``."""
     torch.manual_seed(seed)
     net = DQLMLPDenoiser(action_dim, obs_dim).eval()
+    if compiled:
+        net = _compiled(net)
     coefs = dpm_coefficients(make_schedule("linear"), num_steps)
     obs = torch.randn(states, obs_dim).repeat_interleave(candidates, 0)
     times = _times(coefs, states * candidates)

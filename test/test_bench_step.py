@@ -67,3 +67,14 @@ def test_the_unet_size_times_chunked_actions_and_only_its_own_settings(tmp_path)
                          "unet: base", "unet: batch 16", "--out", str(tmp_path / "u.json")])
     check = result["runs"][0]["checks"]["unet: batch 16 / base"]
     assert math.isfinite(check["value"]) and check["value"] > 0
+
+
+def test_compiled_cases_are_timed_and_checked_against_their_eager_case(tmp_path):
+    bench = _load()
+    assert all(case.endswith("_compiled") and case[: -len("_compiled")] in bench.project_cases()
+               for case in bench.COMPILED_CASES)
+    result = bench.main(["--threads", "1", "--warmup", "1", "--repeats", "1", "--cases", "sample_10x100",
+                         "sample_10x100_compiled", "--out", str(tmp_path / "c.json")])
+    checks = result["runs"][0]["checks"]
+    for name in ("project sample_10x100/sample_10x100_compiled", "project/floor sample_10x100_compiled"):
+        assert math.isfinite(checks[name]["value"]) and checks[name]["value"] > 0

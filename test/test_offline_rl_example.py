@@ -221,3 +221,17 @@ def test_fql_row_trains_and_evaluates(tmp_path, minari_root):
         assert name in scalars, f"{name} not logged; logged {sorted(scalars)}"
         assert all(math.isfinite(v) for _, v in scalars[name]), (name, scalars[name])
     assert [step for step, _ in scalars["eval/normalized_score"]] == [20]
+
+
+def test_compiled_networks_train_cdp_and_evaluate(tmp_path, minari_root):
+    """compile.networks=true: the actor's backbone and the Q ensemble compiled, the contraction term (the default
+    run is CDP) on the eager backbone; the run trains, logs finite losses and evaluates."""
+    run_dir = tmp_path / "compiled"
+    proc = run_script([f"hydra.run.dir={run_dir}", "compile.networks=true", "optim.gradient_steps=20",
+                       "logger.log_interval=10", "logger.eval_iter=20"], minari_root)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    scalars = read_scalars(run_dir)
+    for name in ("train/loss_actor", "train/loss_contraction", "train/loss_qvalue", "eval/normalized_score"):
+        assert name in scalars, f"{name} not logged; logged {sorted(scalars)}"
+        assert all(math.isfinite(v) for _, v in scalars[name]), (name, scalars[name])
+    assert scalars["train/loss_contraction"][-1][1] > 0

@@ -120,6 +120,9 @@ compile:
                           # needs double backward, which torch.compile does not support
   compile_mode: null      # null: "reduce-overhead", or "default" with cudagraphs (as TorchRL's sota-implementations)
   cudagraphs: false       # CUDA graphs (tensordict.nn.CudaGraphModule), CUDA only
+  networks: false         # torch.compile the networks only (the actor's backbone, the Q ensemble), not the update:
+                          # works with the contraction term, which runs the eager backbone; measured in
+                          # docs/benchmarks.md ("Compiled networks"); each new batch shape compiles once (seconds)
 
 hydra:
   job:

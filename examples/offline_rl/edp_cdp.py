@@ -157,6 +157,16 @@ class Agent(NamedTuple):
     diffusion_actor: ContractiveDiffusionActor | None = None  # the sampler (its EMA parameters in loss.target_*)
 
 
+def compile_networks(agent: Agent) -> None:
+    """``compile.networks=true``: the diffusion actor's backbone and the loss's Q ensemble through
+    ``torch.compile`` (``ContractiveDiffusionActor.compile_denoiser``, ``QValueMLP.compile_ensemble``)."""
+    if agent.diffusion_actor is not None:
+        agent.diffusion_actor.compile_denoiser()
+    q_module = getattr(getattr(agent.loss, "qvalue_network", None), "module", None)
+    if callable(getattr(q_module, "compile_ensemble", None)):
+        q_module.compile_ensemble()
+
+
 def make_diffusion_actor(cfg, obs_dim, action_dim, action_spec, device) -> ContractiveDiffusionActor:
     """The diffusion actor of dql, edp, idql and cdp: Diffusion-QL's MLP denoiser and the ``network.*`` sampler."""
     if cfg.network.schedule == "linear":
@@ -325,6 +335,8 @@ def main(cfg: DictConfig) -> float | None:
     # --- the algorithm: networks, loss, optimiser groups, target updater, evaluation policy ---
     agent = BUILDERS[spec.loss](cfg, contraction, obs_dim, action_dim, action_spec, device)
     loss_module = agent.loss
+    if cfg.compile.networks:
+        compile_networks(agent)
 
     # --- optimiser: Adam per network; the actor's lr (and EDP's critic's) decays with a cosine to 0 at the end ---
     # fused Adam (one kernel for all parameters; CPU and CUDA): part of the EDP iteration speed-up

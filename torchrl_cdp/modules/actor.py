@@ -38,6 +38,7 @@ hands the encoder ``tensordict.select(*in_keys)``, and ``sample`` takes that sub
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Sequence
 
@@ -237,8 +238,73 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         return t.reshape(batch_numel)
 
     def model_output(self, noisy_flat: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
-        """Raw backbone output on flattened actions ``[B, D]``, times ``[B]`` and conditions ``[B, C]``."""
+        """Raw backbone output on flattened actions ``[B, D]``, times ``[B]`` and conditions ``[B, C]``
+        (through the compiled backbone after :meth:`compile_denoiser`, except inside :meth:`eager_denoiser`
+        and ``torch.func`` transforms)."""
+        compiled = self.__dict__.get("_compiled_denoiser")
+        if (compiled is not None and noisy_flat.shape[0] >= self.__dict__["_compiled_min_batch"]
+                and not self.__dict__.get("_eager_depth") and not torch.compiler.is_compiling()
+                and not torch._C._are_functorch_transforms_active()):
+            return compiled(noisy_flat, t, cond)
         return self.denoiser(noisy_flat, t, cond)
+
+    def compile_denoiser(self, min_batch: int = 16, **compile_kwargs) -> "ContractiveDiffusionActor":
+        """Run the backbone through :func:`torch.compile` (``dynamic=False`` unless given) from now on, for calls
+        of at least ``min_batch`` rows; returns ``self``.
+
+        Smaller calls (one state, a few candidates) stay eager: there the kernels are not where the time goes,
+        and a compiled call first checks the guards of every graph compiled for this backbone (one per shape
+        and grad mode), which made one-state sampling 15-20% slower in ``benchmarks/bench_step.py``.
+
+        Only the backbone is compiled, not the sampler loop or the losses (TensorDict code), so the same
+        compiled graphs serve training (the diffusion loss's forward and backward), the losses' target
+        actions and :meth:`sample`. Parameters stay the module's own: state dicts, optimizers, EMA copies
+        and TorchRL's parameter swaps (``to_module``) are unchanged, and a swap does not recompile. The
+        contraction term differentiates the backbone twice, which compiled graphs do not support: it runs
+        the eager backbone (:meth:`eager_denoiser`; ``torch.func`` transforms always do). Each new input
+        shape or grad mode compiles once (seconds on a CPU). Copies (``copy.deepcopy``, pickling) are not
+        compiled: call this on the copy. ``benchmarks/bench_step.py`` (``*_compiled`` cases) measures what it
+        buys.
+
+        Example:
+            >>> import torch
+            >>> from torchrl_cdp import ContractiveDiffusionActor
+            >>> actor = ContractiveDiffusionActor(2, 3).compile_denoiser()
+            >>> obs = torch.randn(64, 3)
+            >>> compiled = actor.sample(obs, noise=torch.zeros(64, 2))  # doctest: +SKIP
+            >>> with actor.eager_denoiser():
+            ...     eager = actor.sample(obs, noise=torch.zeros(64, 2))
+            >>> eager.shape
+            torch.Size([64, 2])
+        """
+        if isinstance(min_batch, bool) or not isinstance(min_batch, int) or min_batch < 1:
+            raise ValueError(f"min_batch must be a positive int (the fewest rows a compiled call takes), got {min_batch!r}")
+        kwargs = {"dynamic": False, **compile_kwargs}
+        self.__dict__["_compiled_min_batch"] = min_batch
+        self.__dict__["_compiled_denoiser"] = torch.compile(self.denoiser, **kwargs)
+        return self
+
+    @property
+    def denoiser_compiled(self) -> bool:
+        """Whether :meth:`compile_denoiser` was called on this actor."""
+        return self.__dict__.get("_compiled_denoiser") is not None
+
+    @contextlib.contextmanager
+    def eager_denoiser(self):
+        """Within this context the backbone runs eagerly even after :meth:`compile_denoiser` (the contraction
+        term's double backward); re-entrant."""
+        self.__dict__["_eager_depth"] = self.__dict__.get("_eager_depth", 0) + 1
+        try:
+            yield self
+        finally:
+            self.__dict__["_eager_depth"] -= 1
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.pop("_compiled_denoiser", None)  # a compiled graph is not copied or pickled (see compile_denoiser)
+        state.pop("_eager_depth", None)
+        state.pop("_compiled_min_batch", None)
+        return state
 
     def eps_from_condition(self, noisy_flat, t, cond):
         """Predicted noise on flattened inputs, whatever the head predicts."""

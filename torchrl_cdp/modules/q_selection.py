@@ -86,10 +86,26 @@ class QValueMLP(nn.Module):
         action = action.reshape(-1, self.action_numel)
         obs = observation.expand(*batch, self.obs_dim).reshape(-1, self.obs_dim)
         h = torch.cat([obs, action], -1)  # [N, in], shared by every member
-        members = None
+        tensors = []
         for i, layer in enumerate(self.mlp):
+            if isinstance(layer, nn.Linear) or (isinstance(layer, nn.LayerNorm) and layer.elementwise_affine):
+                tensors += [params["mlp", str(i), "weight"], params.get(("mlp", str(i), "bias"), None)]
+        compiled = self.__dict__.get("_compiled_ensemble")
+        if compiled is not None and not torch.compiler.is_compiling() and not torch._C._are_functorch_transforms_active():
+            h = compiled(h, tensors)
+        else:
+            h = self._ensemble_layers(h, tensors)
+        return h.reshape(h.shape[0], *batch, h.shape[-1])
+
+    def _ensemble_layers(self, h: torch.Tensor, tensors: list) -> torch.Tensor:
+        """The layers of :meth:`forward_ensemble` on the shared input ``h`` ``[N, in]``: ``[E, N, out]``;
+        ``tensors`` the members' stacked weights and biases in layer order (a tensor-only function, what
+        :meth:`compile_ensemble` compiles)."""
+        members, k = None, 0
+        for layer in self.mlp:
             if isinstance(layer, nn.Linear):
-                weight, bias = params["mlp", str(i), "weight"], params["mlp", str(i), "bias"]
+                weight, bias = tensors[k], tensors[k + 1]
+                k += 2
                 if members is None:  # all members' first layers in one product: [N, E * out]
                     members, out = weight.shape[0], weight.shape[1]
                     h = torch.addmm(bias.reshape(-1), h, weight.reshape(members * out, -1).t())
@@ -98,17 +114,25 @@ class QValueMLP(nn.Module):
                     h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
             elif isinstance(layer, nn.LayerNorm):
                 h = nn.functional.layer_norm(h, layer.normalized_shape, eps=layer.eps)
-                weight = params["mlp", str(i), "weight"].unsqueeze(1) if layer.weight is not None else None
-                bias = params["mlp", str(i), "bias"].unsqueeze(1) if layer.bias is not None else None
-                if weight is not None and bias is not None:
-                    h = torch.addcmul(bias, h, weight)
-                elif weight is not None:
-                    h = h * weight
-                elif bias is not None:
-                    h = h + bias
+                if layer.elementwise_affine:
+                    weight, bias = tensors[k], tensors[k + 1]
+                    k += 2
+                    h = torch.addcmul(bias.unsqueeze(1), h, weight.unsqueeze(1)) if bias is not None else h * weight.unsqueeze(1)
             else:
                 h = layer(h)
-        return h.reshape(members, *batch, h.shape[-1])
+        return h
+
+    def compile_ensemble(self, **compile_kwargs) -> "QValueMLP":
+        """Run :meth:`forward_ensemble`'s layers through :func:`torch.compile` (``dynamic=False`` unless given)
+        from now on; returns ``self``. The parameters stay the caller's (the loss's stacked ensemble), so
+        optimizers and target updates are unchanged. Copies and pickles are not compiled."""
+        self.__dict__["_compiled_ensemble"] = torch.compile(self._ensemble_layers, **{"dynamic": False, **compile_kwargs})
+        return self
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.pop("_compiled_ensemble", None)
+        return state
 
 
 def make_qvalue_network(obs_dim: int, action_dim: int | Sequence[int], hidden_dim: int = 256, num_layers: int = 3, *,

@@ -114,6 +114,12 @@ def mish(x: torch.Tensor) -> torch.Tensor:
         >>> bool(torch.allclose(mish(x), torch.nn.functional.mish(x), atol=1e-6))
         True
     """
+    if torch.compiler.is_compiling():
+        # inside torch.compile: the one-exp formula out of place, which inductor fuses into one loop and
+        # differentiates itself (its decomposition of aten::mish goes through tanh, log1p and exp)
+        e = torch.exp(x.clamp(max=_SATURATION))
+        n = e * (e + 2)
+        return x * n / (n + 2)
     # one formula per size, with or without a graph, so that sampling with and without autograd
     # gives bitwise the same actions
     graph = (torch.is_grad_enabled() and x.requires_grad) or torch._C._are_functorch_transforms_active()

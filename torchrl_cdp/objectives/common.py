@@ -1,6 +1,8 @@
 """Pieces shared by the CDP losses: the denoising loss and the contraction term on one batch."""
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from tensordict import TensorDictBase
 
@@ -145,6 +147,12 @@ def contraction_term(actor, flat: torch.Tensor, noise: torch.Tensor, t: torch.Te
     one pass is kept: the selection would synchronise with the host every step.
     """
     config = ContractionConfig.coerce(config)
+    eager = actor.eager_denoiser() if hasattr(actor, "eager_denoiser") else contextlib.nullcontext()
+    with eager:  # double backward: never through a compiled backbone (ContractiveDiffusionActor.compile_denoiser)
+        return _contraction_term(actor, flat, noise, t, cond, config)
+
+
+def _contraction_term(actor, flat, noise, t, cond, config: ContractionConfig):
     if config.type == "end_to_end":
         return _end_to_end_term(actor, flat, cond, config)
     x, times, a, b, c = _penalty_points(actor, flat, noise, t, cond, config)
