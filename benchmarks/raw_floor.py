@@ -83,7 +83,8 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
                   num_steps: int = 15, eta: float = 1.0, gamma: float = 0.99, tau: float = 0.005,
                   contraction: ContractionConfig | None = None, seed: int = 0, compiled: bool = False):
     """One raw EDP (or CDP) iteration on a fixed batch: ``fn()`` runs it. ``compiled``: every network call
-    through ``torch.compile(module, dynamic=False)`` (the contraction term's double backward eager)."""
+    through ``torch.compile(module, dynamic=False)`` and the target actions' solver loop as one compiled graph
+    (the contraction term's double backward eager), as ``ContractiveDiffusionActor.compile_denoiser``."""
     torch.manual_seed(seed)
     sched = make_schedule("linear")
     actor = DQLMLPDenoiser(action_dim, obs_dim, hidden_dim=hidden_dim)
@@ -98,8 +99,9 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
     # the contraction term needs the actor's schedule / eps conversion: an actor wrapping this denoiser
     shim = ContractiveDiffusionActor(action_dim, obs_dim, actor, prediction="sample", num_steps=num_steps,
                                      action_low=-1.0, action_high=1.0) if contraction is not None else None
+    dpm_sample = torch.compile(_dpm_sample, dynamic=False) if compiled else _dpm_sample  # the whole target loop
     if compiled:
-        actor, q1, q2, actor_t, q1_t, q2_t = (_compiled(m) for m in (actor, q1, q2, actor_t, q1_t, q2_t))
+        actor, q1, q2, q1_t, q2_t = (_compiled(m) for m in (actor, q1, q2, q1_t, q2_t))
     g = torch.Generator().manual_seed(seed)
     obs, next_obs = torch.randn(batch, obs_dim, generator=g), torch.randn(batch, obs_dim, generator=g)
     act = torch.rand(batch, action_dim, generator=g) * 2 - 1
@@ -132,7 +134,7 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
         loss_actor = (loss_diff + eta * (-qa1 / qa2.abs().mean().detach()) + loss_contr).mean()
         # critic loss
         with torch.no_grad():
-            next_act = _dpm_sample(actor_t, next_obs, torch.randn(batch, action_dim), coefs, times)
+            next_act = dpm_sample(actor_t, next_obs, torch.randn(batch, action_dim), coefs, times)
             v = torch.min(q1_t(next_obs, next_act), q2_t(next_obs, next_act))
             y = rew + gamma * not_done * v
         loss_q = (q1(obs, act) - y).pow(2).mean() + (q2(obs, act) - y).pow(2).mean()
@@ -186,14 +188,13 @@ def sampler(obs_dim: int = 11, action_dim: int = 3, states: int = 1, candidates:
     15 DPM-Solver++(2M) steps), under ``torch.inference_mode``."""
     torch.manual_seed(seed)
     net = DQLMLPDenoiser(action_dim, obs_dim).eval()
-    if compiled:
-        net = _compiled(net)
+    dpm_sample = torch.compile(_dpm_sample, dynamic=False) if compiled else _dpm_sample  # the whole loop, one graph
     coefs = dpm_coefficients(make_schedule("linear"), num_steps)
     obs = torch.randn(states, obs_dim).repeat_interleave(candidates, 0)
     times = _times(coefs, states * candidates)
 
     def fn():
         with torch.inference_mode():
-            return _dpm_sample(net, obs, torch.randn(states * candidates, action_dim), coefs, times)
+            return dpm_sample(net, obs, torch.randn(states * candidates, action_dim), coefs, times)
 
     return fn

@@ -135,7 +135,7 @@ def test_compiled_q_ensemble_equals_the_eager_one():
 
 
 def test_calls_below_min_batch_stay_eager():
-    actor = _actor().compile_denoiser(min_batch=8)
+    actor = _actor().compile_denoiser(min_batch=8, sampler=False)
     calls = []
 
     def compiled(*args):
@@ -157,3 +157,31 @@ def test_calls_below_min_batch_stay_eager():
 def test_min_batch_must_be_a_positive_int(bad):
     with pytest.raises(ValueError, match="min_batch must be a positive int"):
         _actor().compile_denoiser(min_batch=bad)
+
+
+def test_sampling_without_grad_runs_the_whole_solver_loop_compiled():
+    """sampler=True: one compiled call per sample() without grad, for one state too, with the eager actions;
+    DDPM, trajectories and calls with grad take the per-call path."""
+    actor = _actor(num_extra_steps=2)
+    eager = copy.deepcopy(actor)
+    actor.compile_denoiser(min_batch=1000)  # no per-call graphs: every compiled call below is the loop's
+    solve = actor.__dict__["_compiled_solve"]
+    calls = []
+
+    def recording(cond, x, ts, solver):
+        calls.append((x.shape[0], solver))
+        return solve(cond, x, ts, solver)
+
+    actor.__dict__["_compiled_solve"] = recording
+    obs = torch.randn(5)
+    for solver in ("dpmsolver++_2m", "ddim", "euler"):
+        noise = torch.randn(1, 3)
+        with torch.no_grad():
+            torch.testing.assert_close(actor.sample(obs, noise=noise, solver=solver),
+                                       eager.sample(obs, noise=noise, solver=solver), **TOL)
+    assert calls == [(1, "dpmsolver++_2m"), (1, "ddim"), (1, "euler")]
+    with torch.no_grad():
+        actor.sample(obs, solver="ddpm")
+        actor.sample(obs, return_trajectory=True)
+    actor.sample(obs)  # grad enabled
+    assert len(calls) == 3

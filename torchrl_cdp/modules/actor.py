@@ -243,28 +243,42 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         and ``torch.func`` transforms)."""
         compiled = self.__dict__.get("_compiled_denoiser")
         if (compiled is not None and noisy_flat.shape[0] >= self.__dict__["_compiled_min_batch"]
-                and not self.__dict__.get("_eager_depth") and not torch.compiler.is_compiling()
-                and not torch._C._are_functorch_transforms_active()):
+                and self._compiled_path_allowed()):
             return compiled(noisy_flat, t, cond)
         return self.denoiser(noisy_flat, t, cond)
 
-    def compile_denoiser(self, min_batch: int = 16, **compile_kwargs) -> "ContractiveDiffusionActor":
-        """Run the backbone through :func:`torch.compile` (``dynamic=False`` unless given) from now on, for calls
-        of at least ``min_batch`` rows; returns ``self``.
+    def _compiled_path_allowed(self) -> bool:
+        """Not inside :meth:`eager_denoiser`, another compiled graph or a ``torch.func`` transform."""
+        return (not self.__dict__.get("_eager_depth") and not torch.compiler.is_compiling()
+                and not torch._C._are_functorch_transforms_active())
 
-        Smaller calls (one state, a few candidates) stay eager: there the kernels are not where the time goes,
-        and a compiled call first checks the guards of every graph compiled for this backbone (one per shape
-        and grad mode), which made one-state sampling 15-20% slower in ``benchmarks/bench_step.py``.
+    def _solve(self, cond: torch.Tensor | None, x: torch.Tensor, ts: torch.Tensor, solver: str) -> torch.Tensor:
+        """The deterministic solver loop of :meth:`sample` (then the Diffusion-X steps), what
+        :meth:`compile_denoiser` compiles as one graph."""
+        x0_fn = self.x0_fn(cond)
+        x = get_sampler(solver)(x0_fn, x, ts, self.schedule)
+        if self.num_extra_steps:
+            x = diffusion_x_steps(x0_fn, x, ts[-1], self.num_extra_steps)
+        return x
 
-        Only the backbone is compiled, not the sampler loop or the losses (TensorDict code), so the same
-        compiled graphs serve training (the diffusion loss's forward and backward), the losses' target
-        actions and :meth:`sample`. Parameters stay the module's own: state dicts, optimizers, EMA copies
-        and TorchRL's parameter swaps (``to_module``) are unchanged, and a swap does not recompile. The
-        contraction term differentiates the backbone twice, which compiled graphs do not support: it runs
-        the eager backbone (:meth:`eager_denoiser`; ``torch.func`` transforms always do). Each new input
-        shape or grad mode compiles once (seconds on a CPU). Copies (``copy.deepcopy``, pickling) are not
-        compiled: call this on the copy. ``benchmarks/bench_step.py`` (``*_compiled`` cases) measures what it
-        buys.
+    def compile_denoiser(self, min_batch: int = 16, sampler: bool = True, **compile_kwargs) -> "ContractiveDiffusionActor":
+        """Run the backbone through :func:`torch.compile` (``dynamic=False`` unless given) from now on; returns ``self``.
+
+        Two kinds of graphs: (1) the backbone alone, for calls of at least ``min_batch`` rows with or without
+        grad (the diffusion loss's forward and backward); smaller calls stay eager, since a compiled call first
+        checks the guards of every graph compiled for this backbone, which made one-state calls 15-20% slower
+        in ``benchmarks/bench_step.py``. (2) With ``sampler=True``, a :meth:`sample` call without grad
+        (evaluation, candidates, the losses' target actions) runs its whole solver loop, and the Diffusion-X
+        steps, as one graph, for any number of rows (one state included); DDPM (fresh noise at every step) and
+        ``return_trajectory`` take the per-call path.
+
+        Parameters stay the module's own: state dicts, optimizers, EMA copies and TorchRL's parameter swaps
+        (``to_module``) are unchanged, and a swap does not recompile. The contraction term differentiates the
+        backbone twice, which compiled graphs do not support: it runs the eager backbone
+        (:meth:`eager_denoiser`; ``torch.func`` transforms always do). Each new input shape, grad mode, solver
+        or step count compiles once (seconds on a CPU; about 15 s for 15 unrolled solver steps). Copies
+        (``copy.deepcopy``, pickling) are not compiled: call this on the copy. ``benchmarks/bench_step.py``
+        (the ``*_compiled`` cases; docs/benchmarks.md) measures what it buys.
 
         Example:
             >>> import torch
@@ -282,6 +296,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         kwargs = {"dynamic": False, **compile_kwargs}
         self.__dict__["_compiled_min_batch"] = min_batch
         self.__dict__["_compiled_denoiser"] = torch.compile(self.denoiser, **kwargs)
+        self.__dict__["_compiled_solve"] = torch.compile(self._solve, **kwargs) if sampler else None
         return self
 
     @property
@@ -304,6 +319,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         state.pop("_compiled_denoiser", None)  # a compiled graph is not copied or pickled (see compile_denoiser)
         state.pop("_eager_depth", None)
         state.pop("_compiled_min_batch", None)
+        state.pop("_compiled_solve", None)
         return state
 
     def eps_from_condition(self, noisy_flat, t, cond):
@@ -395,16 +411,21 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         sampler = get_sampler(solver)
         ts = self._time_grid(self.num_steps if num_steps is None else num_steps, x.dtype, x.device)
         ts = ts.clone() if return_trajectory else ts  # the trajectory hands ts to the caller
-        x0_fn = self.x0_fn(cond)
-        # DDPM draws noise at every step: seed it with ``generator``, and keep it off outside RANDOM
-        # exploration so that DETERMINISTIC sampling is deterministic for every solver
-        extra = {}
-        if solver == "ddpm":
-            extra = {"generator": generator, "noise": exploration_type() in (None, ExplorationType.RANDOM)}
-        out = sampler(x0_fn, x, ts, self.schedule, return_trajectory=return_trajectory, **extra)
-        x, traj = out if return_trajectory else (out, None)
-        if self.num_extra_steps:
-            x = diffusion_x_steps(x0_fn, x, ts[-1], self.num_extra_steps)
+        compiled = self.__dict__.get("_compiled_solve")
+        if (compiled is not None and solver != "ddpm" and not return_trajectory and not torch.is_grad_enabled()
+                and self._compiled_path_allowed()):
+            x, traj = compiled(cond, x, ts, solver), None  # the whole solver loop as one graph (compile_denoiser)
+        else:
+            x0_fn = self.x0_fn(cond)
+            # DDPM draws noise at every step: seed it with ``generator``, and keep it off outside RANDOM
+            # exploration so that DETERMINISTIC sampling is deterministic for every solver
+            extra = {}
+            if solver == "ddpm":
+                extra = {"generator": generator, "noise": exploration_type() in (None, ExplorationType.RANDOM)}
+            out = sampler(x0_fn, x, ts, self.schedule, return_trajectory=return_trajectory, **extra)
+            x, traj = out if return_trajectory else (out, None)
+            if self.num_extra_steps:
+                x = diffusion_x_steps(x0_fn, x, ts[-1], self.num_extra_steps)
         if self.action_low is not None or self.action_high is not None:
             x = x.clamp(min=self.action_low, max=self.action_high)
         shape = tuple(batch) + ((num_samples,) if num_samples is not None else ()) + self.action_shape
