@@ -15,6 +15,8 @@ calls) take their values from PyTorch's own kernel, with or without a graph (so 
 the same actions with and without autograd), and this module's derivative when there is a graph.
 At EDP's sizes this cut a Mish forward + backward from 0.84 to 0.57 ms (256 x 256, one thread) and a
 forward without a graph from 0.43 to 0.15 ms (``benchmarks/bench_step.py`` times the whole step).
+Inside ``torch.compile`` (``ContractiveDiffusionActor.compile_denoiser``) :func:`mish` is the same formula
+written out of place, which inductor fuses with its neighbours and differentiates itself.
 """
 from __future__ import annotations
 
