@@ -78,16 +78,18 @@ def test_compiled_actor_follows_parameters_swapped_in_with_to_module():
     torch.testing.assert_close(after, before)
 
 
-def test_contraction_term_runs_eagerly_under_a_compiled_actor():
-    """The default term differentiates the backbone twice: through a compiled graph that raises; the loss must
-    give the eager loss's values and gradients."""
+@pytest.mark.parametrize("estimator", ["exact", "matrix_free"])
+def test_contraction_term_under_a_compiled_actor_gives_the_eager_loss(estimator):
+    """The exact term of the MLP backbones goes through the compiled forward-tangent Jacobian (first order);
+    the matrix-free one differentiates the backbone twice, which through a compiled graph raises, so it must run
+    the eager backbone. Either way the loss's values and gradients are the eager loss's."""
     batch = TensorDict({"observation": torch.randn(16, 5), "action": torch.rand(16, 3) * 2 - 1}, [16])
     results = []
     for compiled in (False, True):
         actor = _actor()
         if compiled:
             actor.compile_denoiser(min_batch=1)
-        loss = DBCLoss(actor, contraction={"coef": 1.0})
+        loss = DBCLoss(actor, contraction={"coef": 1.0, "estimator": estimator})
         torch.manual_seed(1)
         out = loss(batch)
         total = out["loss_diffusion"] + out["loss_contraction"]

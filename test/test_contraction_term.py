@@ -34,12 +34,15 @@ def test_two_pass_hinge_equals_one_pass_in_value_and_gradient(monkeypatch, contr
         torch.manual_seed(1)
         _, lam = _one_pass(monkeypatch, actor, flat, noise, t, cond, config)
     # a freshly initialised epsilon network expands (all samples violate any bound below 1); the sample
-    # network contracts, and a threshold at the median norm puts about half of its samples above the bound
+    # network contracts, and a threshold half way between the two middle norms puts half of its samples above
+    # the bound, none of them within float rounding of it (where the two passes could round to either side)
+    srt = lam.sort().values
+    middle = float(0.5 * (srt[len(srt) // 2 - 1] + srt[len(srt) // 2]))
     if contraction_type == "chain":  # lam is the product of the step norms, the bound (1 - beta)^m
         m = actor.num_steps
-        beta = min(max(1.0 - float(lam.median()) ** (1 / m), 0.0), 0.99)
+        beta = min(max(1.0 - middle ** (1 / m), 0.0), 0.99)
     else:
-        beta = min(max(float(1.0 - lam.median()), 0.0), 0.99)
+        beta = min(max(1.0 - middle, 0.0), 0.99)
     config = config.replace(threshold=beta)
     params = [p for p in actor.parameters() if p.requires_grad]
     torch.manual_seed(1)
@@ -148,3 +151,58 @@ def test_default_term_on_a_dit_chunk_actor_matches_the_exact_jacobian():
     se = est.std(0) / reps ** 0.5
     assert bool((se < 0.03 * exact.detach()).all()), (exact, se)  # precise enough to tell a 12% error
     assert bool((exact > 0).all()) and bool(((est.mean(0) - exact.detach()).abs() < 4 * se).all()), (est.mean(0), exact, se)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+@pytest.mark.parametrize("kind", ["x0", "eps"])
+def test_action_jacobian_equals_autograd_for_both_predictions(prediction, kind):
+    from torchrl_cdp.contraction import batched_jacobian
+
+    torch.manual_seed(0)
+    actor = ContractiveDiffusionActor(3, 5, prediction=prediction, denoiser_kwargs={"hidden_dim": 32}).double()
+    x, t, c = torch.randn(8, 3).double(), torch.rand(8).double() * 0.9 + 0.05, torch.randn(8, 5).double()
+    fn = actor.x0_from_condition if kind == "x0" else actor.eps_from_condition
+    torch.testing.assert_close(actor.action_jacobian(kind, x, t, c),
+                               batched_jacobian(lambda u: fn(u, t, c), x), rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("contraction_type", ["frobenius", "frobenius_x0", "eigen_exact", "step_map", "step_norm",
+                                              "chain"])
+def test_forward_tangent_jacobians_give_the_autograd_term(monkeypatch, contraction_type):
+    """The exact penalties through ``actor.action_jacobian`` (no double backward) against the same penalties
+    through autograd's Jacobian (the path of backbones without ``forward_with_jacobian``): values and gradients."""
+    torch.manual_seed(0)
+    # float64: in float32 the autograd path's x0 = (a - sigma eps) / alpha round trip differs from the
+    # tangents' by up to 1e-3 (relative) at small sigma; a fresh epsilon network violates every bound
+    actor = ContractiveDiffusionActor(3, 5, num_steps=5, prediction="epsilon", denoiser_kwargs={"hidden_dim": 32})
+    actor = actor.double()
+    flat, noise, t, cond = (v.double() for v in _inputs(32))
+    # eigen's hinge is max(-beta, ...): a wide beta keeps every sample off its floor
+    beta = 10.0 if contraction_type == "eigen_exact" else 0.1
+    config = ContractionConfig(coef=1.0, type=contraction_type, estimator="exact", threshold=beta)
+    params = [p for p in actor.parameters() if p.requires_grad]
+    results = []
+    for use_tangents in (True, False):
+        with monkeypatch.context() as m:
+            if not use_tangents:
+                m.setattr(type(actor), "action_jacobian", lambda self, *args: None)
+            torch.manual_seed(1)
+            out, lam = contraction_term(actor, flat, noise, t, cond, config)
+        grads = torch.autograd.grad(out.sum(), params, allow_unused=True, materialize_grads=True)
+        results.append((out.detach(), lam, grads))
+    (out, lam, grads), (out_ref, lam_ref, grads_ref) = results
+    assert bool((out_ref > (-beta if contraction_type == "eigen_exact" else 0)).all())  # every sample has a gradient
+    torch.testing.assert_close(out, out_ref, atol=1e-10, rtol=1e-8)
+    torch.testing.assert_close(lam, lam_ref, atol=1e-10, rtol=1e-8)
+    for g, g_ref in zip(grads, grads_ref):
+        torch.testing.assert_close(g, g_ref, atol=1e-10, rtol=1e-7)
+
+
+def test_action_jacobian_names_a_bad_kind_and_is_none_without_backbone_support():
+    actor = ContractiveDiffusionActor(3, 5, denoiser_kwargs={"hidden_dim": 16})
+    x, t, c = torch.randn(2, 3), torch.rand(2), torch.randn(2, 5)
+    with pytest.raises(ValueError, match="kind must be 'x0' or 'eps', got 'x'"):
+        actor.action_jacobian("x", x, t, c)
+    unet = ContractiveDiffusionActor((4, 2), 5, denoiser_type="unet",
+                                     denoiser_kwargs=dict(down_dims=(8, 16), kernel_size=3, n_groups=4, step_embed_dim=8))
+    assert unet.action_jacobian("x0", torch.randn(2, 8), t, c) is None

@@ -166,3 +166,28 @@ def test_make_denoiser():
     assert isinstance(make_denoiser("dql_mlp", 2), DQLMLPDenoiser)
     with pytest.raises(ValueError, match="unknown denoiser 'transformer'.*dql_mlp.*residual_mlp"):
         make_denoiser("transformer", 2)
+
+
+@pytest.mark.parametrize("cond_dim", [5, 0])
+@pytest.mark.parametrize("cls, kwargs", [(DQLMLPDenoiser, dict(hidden_dim=32)),
+                                         (ResidualMLPDenoiser, dict(hidden_dim=32, time_dim=8, num_layers=3))])
+def test_forward_with_jacobian_equals_autograd_in_value_and_parameter_gradient(cls, kwargs, cond_dim):
+    """The forward-tangent Jacobian of the MLP backbones (the contraction term's exact path) against autograd's,
+    float64: the output, the Jacobian and the gradient of a function of the Jacobian in every parameter."""
+    from torchrl_cdp.contraction import batched_jacobian
+
+    torch.manual_seed(0)
+    net = cls(3, cond_dim, **kwargs).double()
+    x, t = torch.randn(6, 3, dtype=torch.float64), torch.rand(6, dtype=torch.float64)
+    c = torch.randn(6, cond_dim, dtype=torch.float64) if cond_dim else None
+    out, jac = net.forward_with_jacobian(x, t, c)
+    ref = batched_jacobian(lambda u: net(u, t, c), x)
+    assert jac.shape == (6, 3, 3)
+    torch.testing.assert_close(out, net(x, t, c), rtol=0, atol=1e-14)
+    torch.testing.assert_close(jac, ref, rtol=0, atol=1e-12)
+    params = list(net.parameters())
+    g = torch.autograd.grad((jac + jac.transpose(1, 2)).square().sum(), params, allow_unused=True, materialize_grads=True)
+    g_ref = torch.autograd.grad((ref + ref.transpose(1, 2)).square().sum(), params, allow_unused=True,
+                                materialize_grads=True)
+    for a, b in zip(g, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

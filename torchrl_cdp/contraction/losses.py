@@ -170,6 +170,10 @@ class PenaltyInputs:
         step_a / step_b: ``[N]`` coefficients of the sampler step taken from each point
             (``M = a I + b J_x0``); set for the step-map penalties.
         chain_length: consecutive points per trajectory (``chain``: ``N = B * chain_length``).
+        jacobian: optional ``kind -> [N, d, d]`` giving the exact ``d x0_hat / d x`` (``"x0"``) or
+            ``d eps_hat / d x`` (``"eps"``) at ``x`` without autograd's double backward (or ``None`` where it
+            cannot; :meth:`ContractiveDiffusionActor.action_jacobian
+            <torchrl_cdp.ContractiveDiffusionActor.action_jacobian>`); exact penalties use it when given.
     """
 
     eps_fn: Callable[[torch.Tensor], torch.Tensor]
@@ -181,6 +185,15 @@ class PenaltyInputs:
     step_a: torch.Tensor | None = None
     step_b: torch.Tensor | None = None
     chain_length: int = 1
+    jacobian: Callable[[str], "torch.Tensor | None"] | None = None
+
+    def exact_jacobian(self, kind: str) -> torch.Tensor:
+        """The exact per-sample Jacobian ``[N, d, d]`` of ``x0_fn`` (``kind="x0"``) or ``eps_fn`` (``"eps"``) at
+        ``x``: from :attr:`jacobian` when it gives one, else :func:`batched_jacobian` (autograd)."""
+        jac = self.jacobian(kind) if self.jacobian is not None else None
+        if jac is None:
+            jac = batched_jacobian(self.x0_fn if kind == "x0" else self.eps_fn, self.x)
+        return jac
 
     def x0_fn(self, a: torch.Tensor) -> torch.Tensor:
         alpha = self.schedule.alpha(self.t).reshape(-1, 1)
@@ -214,18 +227,19 @@ def register_penalty(name: str, *, step_map: bool = False):
 
 @register_penalty("frobenius")
 def _frobenius(p: PenaltyInputs):
-    return _frobenius_family(p, p.eps_fn, squared_mean=False)
+    return _frobenius_family(p, "eps", squared_mean=False)
 
 
 @register_penalty("frobenius_x0")
 def _frobenius_x0(p: PenaltyInputs):
-    return _frobenius_family(p, p.x0_fn, squared_mean=True)
+    return _frobenius_family(p, "x0", squared_mean=True)
 
 
-def _frobenius_family(p: PenaltyInputs, fn, squared_mean: bool):
+def _frobenius_family(p: PenaltyInputs, kind: str, squared_mean: bool):
     beta, d = p.config.threshold, p.x.shape[-1]
+    fn = p.x0_fn if kind == "x0" else p.eps_fn
     if p.exact:
-        jac_sym = symmetrize(batched_jacobian(fn, p.x))
+        jac_sym = symmetrize(p.exact_jacobian(kind))
         with torch.no_grad():
             lam = lambda_max_exact(jac_sym)
         loss = mean_squared_frobenius(jac_sym, beta) if squared_mean else shifted_frobenius(jac_sym, beta)
@@ -246,7 +260,7 @@ def _eigen(p: PenaltyInputs):
 
 @register_penalty("eigen_exact")
 def _eigen_exact(p: PenaltyInputs):
-    lam = lambda_max_exact(symmetrize(batched_jacobian(p.eps_fn, p.x)))
+    lam = lambda_max_exact(symmetrize(p.exact_jacobian("eps")))
     return eigen_hinge(lam, p.schedule.f(p.t), p.schedule.h(p.t), p.config.threshold), lam.detach()
 
 
@@ -270,7 +284,7 @@ def _step_map(p: PenaltyInputs):
     a, b = _step_coefficients(p)
     x, k = p.x, p.config.num_power_iterations
     if p.exact:
-        lam = a + b * lambda_max_exact(symmetrize(batched_jacobian(p.x0_fn, x)))
+        lam = a + b * lambda_max_exact(symmetrize(p.exact_jacobian("x0")))
         return step_map_hinge(lam, p.config.threshold), lam.detach()
     a_, b_ = a.reshape(-1, 1), b.reshape(-1, 1)
     x0_sym = sym_matvec(p.x0_fn, x)
@@ -291,17 +305,17 @@ def _step_map(p: PenaltyInputs):
 
 
 def spectral_norm(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, *,
-                  exact: bool, num_power_iterations: int = 3) -> torch.Tensor:
+                  exact: bool, num_power_iterations: int = 3, jacobian: torch.Tensor | None = None) -> torch.Tensor:
     """Per-sample largest singular value of ``M = a I + b J_fn(x)`` (``a``, ``b``: ``[N]``), differentiable.
 
-    Exact: singular values of the stacked Jacobians. Matrix-free: power iteration on ``M^T M`` (one
+    Exact: singular values of the stacked Jacobians (``jacobian``, ``[N, d, d]``, when the caller has them). Matrix-free: power iteration on ``M^T M`` (one
     JVP and one VJP per iteration, no graph) for the top right singular vector ``v``, then the
     differentiable ``||M v||`` (one JVP with graph), a lower bound that is tight once ``v`` converged.
     """
     a_, b_ = a.reshape(-1, 1), b.reshape(-1, 1)
     if exact:
         eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
-        m = a_.unsqueeze(-1) * eye + b_.unsqueeze(-1) * batched_jacobian(fn, x)
+        m = a_.unsqueeze(-1) * eye + b_.unsqueeze(-1) * (batched_jacobian(fn, x) if jacobian is None else jacobian)
         return torch.linalg.matrix_norm(m, ord=2)
     if not _use_autograd(x):
         from torch.func import jvp, vjp
@@ -328,14 +342,16 @@ def spectral_norm(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, a
 @register_penalty("step_norm", step_map=True)
 def _step_norm(p: PenaltyInputs):
     a, b = _step_coefficients(p)
-    sigma = spectral_norm(p.x0_fn, p.x, a, b, exact=p.exact, num_power_iterations=p.config.num_power_iterations)
+    sigma = spectral_norm(p.x0_fn, p.x, a, b, exact=p.exact, num_power_iterations=p.config.num_power_iterations,
+                          jacobian=p.exact_jacobian("x0") if p.exact else None)
     return step_map_hinge(sigma, p.config.threshold), sigma.detach()
 
 
 @register_penalty("chain", step_map=True)
 def _chain(p: PenaltyInputs):
     a, b = _step_coefficients(p)
-    sigma = spectral_norm(p.x0_fn, p.x, a, b, exact=p.exact, num_power_iterations=p.config.num_power_iterations)
+    sigma = spectral_norm(p.x0_fn, p.x, a, b, exact=p.exact, num_power_iterations=p.config.num_power_iterations,
+                          jacobian=p.exact_jacobian("x0") if p.exact else None)
     log_norms = torch.log(sigma.clamp_min(1e-12)).reshape(-1, p.chain_length)
     loss = chain_hinge(log_norms, p.config.threshold)
     # the detached diagnostic: the whole sampler's Lipschitz bound prod_i sigma_i per trajectory
@@ -350,7 +366,8 @@ CONTRACTION_TYPES = tuple(PENALTIES)
 
 def contraction_penalty(eps_fn, noisy_action: torch.Tensor, t: torch.Tensor, schedule: VPSchedule,
                         config: ContractionConfig | dict | None = None, *, step_a: torch.Tensor | None = None,
-                        step_b: torch.Tensor | None = None, chain_length: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+                        step_b: torch.Tensor | None = None, chain_length: int = 1,
+                        jacobian: Callable[[str], "torch.Tensor | None"] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-sample contraction term and a detached estimate of the penalised operator's norm.
 
     Args:
@@ -365,6 +382,8 @@ def contraction_penalty(eps_fn, noisy_action: torch.Tensor, t: torch.Tensor, sch
             step-map penalties, :data:`STEP_MAP_TYPES`; from
             :meth:`~torchrl_cdp.ContractiveDiffusionActor.sampler_steps`).
         chain_length: for ``chain``, the number of consecutive points that make one trajectory.
+        jacobian: optional ``kind -> [B, d, d]`` exact Jacobians at ``noisy_action`` (:class:`PenaltyInputs`);
+            the exact penalties use them instead of autograd's double backward.
 
     Returns:
         ``(loss [B'], lambda [B'])`` with ``B' = B / chain_length``; ``lambda`` is ``lambda_max`` of
@@ -379,5 +398,5 @@ def contraction_penalty(eps_fn, noisy_action: torch.Tensor, t: torch.Tensor, sch
     t = torch.as_tensor(t, dtype=noisy_action.dtype, device=noisy_action.device).reshape(-1)
     if t.numel() == 1:
         t = t.expand(noisy_action.shape[0])
-    inputs = PenaltyInputs(eps_fn, noisy_action, t, schedule, config, exact, step_a, step_b, int(chain_length))
+    inputs = PenaltyInputs(eps_fn, noisy_action, t, schedule, config, exact, step_a, step_b, int(chain_length), jacobian)
     return PENALTIES[config.type](inputs)

@@ -272,9 +272,13 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         steps, as one graph, for any number of rows (one state included); DDPM (fresh noise at every step) and
         ``return_trajectory`` take the per-call path.
 
+        (3) :meth:`action_jacobian`, the contraction term's exact Jacobian for the MLP backbones (forward
+        tangents: a first-order graph, which compiles).
+
         Parameters stay the module's own: state dicts, optimizers, EMA copies and TorchRL's parameter swaps
-        (``to_module``) are unchanged, and a swap does not recompile. The contraction term differentiates the
-        backbone twice, which compiled graphs do not support: it runs the eager backbone
+        (``to_module``) are unchanged, and a swap does not recompile. Where the contraction term differentiates
+        the backbone twice (backbones without ``forward_with_jacobian``, the matrix-free estimator, the
+        sampler-wide penalties), which compiled graphs do not support, it runs the eager backbone
         (:meth:`eager_denoiser`; ``torch.func`` transforms always do). Each new input shape, grad mode, solver
         or step count compiles once (seconds on a CPU; about 15 s for 15 unrolled solver steps). Copies
         (``copy.deepcopy``, pickling) are not compiled: call this on the copy. ``benchmarks/bench_step.py``
@@ -297,6 +301,8 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         self.__dict__["_compiled_min_batch"] = min_batch
         self.__dict__["_compiled_denoiser"] = torch.compile(self.denoiser, **kwargs)
         self.__dict__["_compiled_solve"] = torch.compile(self._solve, **kwargs) if sampler else None
+        self.__dict__["_compiled_jacobian"] = (torch.compile(self._action_jacobian, **kwargs)
+                                               if callable(getattr(self.denoiser, "forward_with_jacobian", None)) else None)
         return self
 
     @property
@@ -306,8 +312,8 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
 
     @contextlib.contextmanager
     def eager_denoiser(self):
-        """Within this context the backbone runs eagerly even after :meth:`compile_denoiser` (the contraction
-        term's double backward); re-entrant."""
+        """Within this context the backbone's calls run eagerly even after :meth:`compile_denoiser` (the contraction
+        term's double backward; :meth:`action_jacobian`, first-order, stays compiled); re-entrant."""
         self.__dict__["_eager_depth"] = self.__dict__.get("_eager_depth", 0) + 1
         try:
             yield self
@@ -320,6 +326,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         state.pop("_eager_depth", None)
         state.pop("_compiled_min_batch", None)
         state.pop("_compiled_solve", None)
+        state.pop("_compiled_jacobian", None)
         return state
 
     def eps_from_condition(self, noisy_flat, t, cond):
@@ -334,6 +341,31 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
             return out
         alpha, sigma = self.schedule.alpha_sigma(t)
         return (noisy_flat - sigma.unsqueeze(-1) * out) / alpha.unsqueeze(-1)
+
+    def action_jacobian(self, kind: str, noisy_flat: torch.Tensor, t: torch.Tensor,
+                        cond: torch.Tensor | None) -> torch.Tensor | None:
+        """``d x0_hat / d a`` (``kind="x0"``) or ``d eps_hat / d a`` (``"eps"``), ``[B, D, D]``, at flattened noisy
+        actions ``[B, D]``, times ``[B]`` and conditions ``[B, C]``, from the backbone's ``forward_with_jacobian``
+        (the MLP backbones: forward tangents, one first-order graph, compiled after :meth:`compile_denoiser`);
+        ``None`` for a backbone without it (the contraction term then differentiates twice with autograd)."""
+        if kind not in ("x0", "eps"):
+            raise ValueError(f"kind must be 'x0' or 'eps', got {kind!r}")
+        if not callable(getattr(self.denoiser, "forward_with_jacobian", None)):
+            return None
+        compiled = self.__dict__.get("_compiled_jacobian")
+        if compiled is not None and not torch.compiler.is_compiling() and not torch._C._are_functorch_transforms_active():
+            return compiled(kind, noisy_flat, t, cond)
+        return self._action_jacobian(kind, noisy_flat, t, cond)
+
+    def _action_jacobian(self, kind, noisy_flat, t, cond):
+        out, jac = self.denoiser.forward_with_jacobian(noisy_flat, t, cond)
+        if (kind == "x0") == (self.prediction == "sample"):
+            return jac
+        # the other quantity: x0 = (a - sigma eps) / alpha, eps = (a - alpha x0) / sigma
+        alpha, sigma = self.schedule.alpha_sigma(t)
+        scale, shift = (sigma, alpha) if kind == "x0" else (alpha, sigma)
+        eye = torch.eye(jac.shape[-1], dtype=jac.dtype, device=jac.device)
+        return (eye - scale.reshape(-1, 1, 1) * jac) / shift.reshape(-1, 1, 1)
 
     # --- public API --------------------------------------------------------------------------
 

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 from torch._functorch.utils import unwrap_dead_wrappers as _unwrap_dead_wrappers
 
-__all__ = ["mish", "Mish"]
+__all__ = ["mish", "mish_derivative", "Mish"]
 
 #: above this ``n / (n + 2) == 1`` in float32 and float64 (1 - 8.5e-18); clamping keeps ``exp`` finite,
 #: so ``n`` never overflows (``e^40`` would) and the backward pass never computes ``0 * inf``
@@ -37,6 +37,19 @@ def _derivative(x: torch.Tensor) -> torch.Tensor:
     e = torch.exp(x.clamp(max=_SATURATION))
     r = 1 / (e * (e + 2) + 2)
     return (1 - 2 * r) + x * (4 * e * (e + 1)) * (r * r)
+
+
+def mish_derivative(x: torch.Tensor) -> torch.Tensor:
+    """``mish'(x)``, differentiable (the backbones' forward Jacobians, ``forward_with_jacobian``, use it).
+
+    Example:
+        >>> import torch
+        >>> x = torch.linspace(-5, 5, 11, requires_grad=True)
+        >>> (g,) = torch.autograd.grad(mish(x).sum(), x)
+        >>> bool(torch.allclose(mish_derivative(x), g))
+        True
+    """
+    return _derivative(x)
 
 
 def _derivative_no_grad(x: torch.Tensor) -> torch.Tensor:

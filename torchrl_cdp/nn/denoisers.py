@@ -27,7 +27,7 @@ import math
 import torch
 from torch import nn
 
-from .activations import Mish
+from .activations import Mish, mish_derivative
 from .dit import DiT1dDenoiser
 from .layers import SinusoidalTimeEmbedding, _check_inputs
 from .unet1d import ConditionalUnet1d
@@ -61,6 +61,30 @@ class DQLMLPDenoiser(nn.Module):
             parts.append(condition)
         return self.mlp(torch.cat(parts, dim=-1))
 
+    def forward_with_jacobian(self, noisy_action: torch.Tensor, t: torch.Tensor, condition: torch.Tensor | None = None):
+        """``(out, J)``: :meth:`forward`'s output ``[B, d]`` and its Jacobian in ``noisy_action``, ``[B, d, d]``.
+
+        The ``d`` tangents of the noisy action are carried through the layers beside the values (``W T`` after a
+        linear layer, ``mish'(z) T`` after an activation): one first-order graph, so the contraction term's
+        gradient needs no double backward (and ``torch.compile`` can compile it), at the cost of ``d`` extra
+        rows per layer. Equal to :func:`~torchrl_cdp.contraction.batched_jacobian` up to float rounding."""
+        _check_inputs(noisy_action, t, condition, self.action_dim, self.cond_dim)
+        parts = [noisy_action, self.time_mlp(t)]
+        if self.cond_dim:
+            parts.append(condition)
+        h, tangent = torch.cat(parts, dim=-1), None  # tangent: [B or 1, d, width], row i = d h / d a_i
+        for layer in self.mlp:
+            if isinstance(layer, nn.Linear):
+                tangent = (layer.weight[:, : self.action_dim].t().unsqueeze(0) if tangent is None
+                           else tangent @ layer.weight.t())
+                h = layer(h)
+            elif isinstance(layer, Mish):
+                tangent = tangent * mish_derivative(h).unsqueeze(1)
+                h = layer(h)
+            else:  # pragma: no cover - the constructor builds only these
+                raise TypeError(f"forward_with_jacobian does not know the layer {layer!r}")
+        return h, tangent.transpose(1, 2)
+
 
 class ResidualMLPDenoiser(nn.Module):
     """DBC's residual MLP ("PearceMlp", Pearce et al. 2023): width 512, GELU, residual layers.
@@ -89,6 +113,34 @@ class ResidualMLPDenoiser(nn.Module):
             h = h / math.sqrt(2.0)
             h = h + self.act(layer(torch.cat([h, side], dim=-1)))
         return self.out(torch.cat([h, side], dim=-1))
+
+    def forward_with_jacobian(self, noisy_action: torch.Tensor, t: torch.Tensor, condition: torch.Tensor | None = None):
+        """``(out, J)``: :meth:`forward`'s output ``[B, d]`` and its Jacobian in ``noisy_action``, ``[B, d, d]``, by
+        forward tangents carried through the layers (as :meth:`DQLMLPDenoiser.forward_with_jacobian`; the residual
+        layers also see the action directly, whose tangent is the identity)."""
+        _check_inputs(noisy_action, t, condition, self.action_dim, self.cond_dim)
+        if self.act.approximate != "none":  # pragma: no cover - the constructor builds the exact GELU
+            raise TypeError(f"forward_with_jacobian needs the exact GELU, got approximate={self.act.approximate!r}")
+        d, width = self.action_dim, self.inp.out_features
+        side = torch.cat([noisy_action, self.time_emb(t)], dim=-1)
+        first = [side, condition] if self.cond_dim else [side]
+        z = self.inp(torch.cat(first, dim=-1))
+        tangent = self.inp.weight[:, :d].t().unsqueeze(0) * _gelu_derivative(z).unsqueeze(1)  # [B, d, width]
+        h = self.act(z)
+        for layer in self.layers:
+            h, tangent = h / math.sqrt(2.0), tangent / math.sqrt(2.0)
+            z = layer(torch.cat([h, side], dim=-1))
+            tangent_z = tangent @ layer.weight[:, :width].t() + layer.weight[:, width: width + d].t().unsqueeze(0)
+            h = h + self.act(z)
+            tangent = tangent + tangent_z * _gelu_derivative(z).unsqueeze(1)
+        out = self.out(torch.cat([h, side], dim=-1))
+        tangent = tangent @ self.out.weight[:, :width].t() + self.out.weight[:, width: width + d].t().unsqueeze(0)
+        return out, tangent.transpose(1, 2)
+
+
+def _gelu_derivative(x: torch.Tensor) -> torch.Tensor:
+    """``d/dx [x Phi(x)] = Phi(x) + x phi(x)`` (the exact GELU), differentiable."""
+    return 0.5 * (1.0 + torch.erf(x * (1.0 / math.sqrt(2.0)))) + x * torch.exp(-0.5 * x * x) * (1.0 / math.sqrt(2.0 * math.pi))
 
 
 DENOISERS = {"dql_mlp": DQLMLPDenoiser, "residual_mlp": ResidualMLPDenoiser}

@@ -163,6 +163,8 @@ def _contraction_term(actor, flat, noise, t, cond, config: ContractionConfig):
         xs, ts = pick(x).reshape(-1, x.shape[-1]), pick(times).reshape(-1)
         cs = None if c is None else pick(c).reshape(-1, c.shape[-1])
         extra = {} if a is None else {"step_a": pick(a).reshape(-1), "step_b": pick(b).reshape(-1), "chain_length": m}
+        if callable(getattr(actor, "action_jacobian", None)):  # exact Jacobians without a double backward
+            extra["jacobian"] = lambda kind: actor.action_jacobian(kind, xs, ts, cs)
         return contraction_penalty(lambda u: actor.eps_from_condition(u, ts, cs), xs, ts, actor.schedule, config,
                                    **extra)
 
