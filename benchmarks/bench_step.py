@@ -293,6 +293,8 @@ CONTRACTION_SIZES = {
     "unet": (CAN_UNET, "unet"),
 }
 #: the settings timed at a size (default: every one); the UNet's chain forms would cost minutes per step
+#: the sizes whose default term is also timed with compiled networks (``compile_denoiser``)
+COMPILED_SIZES = ("d4rl", "robomimic")
 SIZE_SETTINGS = {"unet": ("default", "batch 16", "every 4", "batch 32, every 4", "batch 16, every 4",
                           "matrix_free, 1 power iteration, batch 16", "step_map (the default before frobenius_x0)")}
 
@@ -318,6 +320,11 @@ def contraction_cases() -> dict:
         for name, kwargs in settings.items():
             cases[f"{size_name}: {name}"] = lambda kwargs=kwargs, size=size, denoiser=denoiser: project_dbc(
                 dict(coef=1.0, **kwargs), size, denoiser)
+        if size_name in COMPILED_SIZES:  # the default term and its base step with compiled networks
+            cases[f"{size_name}: base, compiled"] = lambda size=size, denoiser=denoiser: project_dbc(
+                None, size, denoiser, compiled=True)
+            cases[f"{size_name}: default, compiled"] = lambda size=size, denoiser=denoiser: project_dbc(
+                dict(coef=1.0), size, denoiser, compiled=True)
     return cases
 
 
@@ -487,6 +494,13 @@ def checks_contraction(times: dict) -> dict:
             if value is not None:
                 out[f"{size_name}: {name} / {base.split(': ', 1)[1]}"] = {"value": value, "target": TARGETS["contraction_over_base"],
                                                      "met": value <= TARGETS["contraction_over_base"]}
+        for num, den, target in (("default, compiled", "base, compiled", TARGETS["contraction_over_base"]),
+                                 ("default, compiled", "base", TARGETS["contraction_over_base"]),
+                                 ("default", "default, compiled", None)):
+            value = _ratio(times, ("contraction", f"{size_name}: {num}"), ("contraction", f"{size_name}: {den}"))
+            if value is not None:
+                out[f"{size_name}: {num} / {den}"] = {"value": value, "target": target,
+                                                      "met": None if target is None else value <= target}
     return out
 
 

@@ -83,8 +83,8 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
                   num_steps: int = 15, eta: float = 1.0, gamma: float = 0.99, tau: float = 0.005,
                   contraction: ContractionConfig | None = None, seed: int = 0, compiled: bool = False):
     """One raw EDP (or CDP) iteration on a fixed batch: ``fn()`` runs it. ``compiled``: every network call
-    through ``torch.compile(module, dynamic=False)`` and the target actions' solver loop as one compiled graph
-    (the contraction term's double backward eager), as ``ContractiveDiffusionActor.compile_denoiser``."""
+    through ``torch.compile(module, dynamic=False)``, the target actions' solver loop as one compiled graph and
+    the contraction term's forward-tangent Jacobian compiled, as ``ContractiveDiffusionActor.compile_denoiser``."""
     torch.manual_seed(seed)
     sched = make_schedule("linear")
     actor = DQLMLPDenoiser(action_dim, obs_dim, hidden_dim=hidden_dim)
@@ -102,6 +102,8 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
     dpm_sample = torch.compile(_dpm_sample, dynamic=False) if compiled else _dpm_sample  # the whole target loop
     if compiled:
         actor, q1, q2, q1_t, q2_t = (_compiled(m) for m in (actor, q1, q2, q1_t, q2_t))
+        if shim is not None:  # the term's forward-tangent Jacobian compiled, as the project's
+            shim.compile_denoiser(sampler=False)
     g = torch.Generator().manual_seed(seed)
     obs, next_obs = torch.randn(batch, obs_dim, generator=g), torch.randn(batch, obs_dim, generator=g)
     act = torch.rand(batch, action_dim, generator=g) * 2 - 1
@@ -151,7 +153,8 @@ def edp_iteration(obs_dim: int = 11, action_dim: int = 3, batch: int = 256, *, h
 def dbc_step(obs_shape=(2, 19), action_dim: int = 7, batch: int = 512, *, denoiser: str = "residual_mlp",
              lr: float = 3e-4, contraction: ContractionConfig | None = None, seed: int = 0, compiled: bool = False):
     """One raw DBC step (epsilon prediction, as :class:`~torchrl_cdp.DBCLoss`'s default actor) on a fixed batch
-    (``compiled``: the network's plain call through ``torch.compile``, the contraction term eager)."""
+    (``compiled``: the network's plain call and the contraction term's forward-tangent Jacobian through
+    ``torch.compile``)."""
     torch.manual_seed(seed)
     sched = make_schedule("linear")
     cond_dim = math.prod(obs_shape)
@@ -161,6 +164,8 @@ def dbc_step(obs_shape=(2, 19), action_dim: int = 7, batch: int = 512, *, denois
         if contraction is not None else None
     if compiled:
         net = _compiled(net)
+        if shim is not None:
+            shim.compile_denoiser(sampler=False)
     g = torch.Generator().manual_seed(seed)
     obs = torch.randn(batch, *obs_shape, generator=g).reshape(batch, cond_dim)
     act = torch.rand(batch, action_dim, generator=g) * 2 - 1

@@ -1,0 +1,7 @@
+- dataset=pointmaze/medium
+- algo=edp
+- seed=0
+- replay_buffer.data_fraction=0.1
+- optim.gradient_steps=20000
+- compile.networks=true
+- logger.progress_bar=false

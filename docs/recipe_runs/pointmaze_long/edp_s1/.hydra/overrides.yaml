@@ -1,0 +1,6 @@
+- dataset=pointmaze/medium
+- algo=edp
+- seed=1
+- optim.gradient_steps=20000
+- compile.networks=true
+- logger.progress_bar=false
