@@ -294,7 +294,7 @@ CONTRACTION_SIZES = {
 }
 #: the settings timed at a size (default: every one); the UNet's chain forms would cost minutes per step
 #: the sizes whose default term is also timed with compiled networks (``compile_denoiser``)
-COMPILED_SIZES = ("d4rl", "robomimic")
+COMPILED_SIZES = ("d4rl", "robomimic", "unet")
 SIZE_SETTINGS = {"unet": ("default", "batch 16", "every 4", "batch 32, every 4", "batch 16, every 4",
                           "matrix_free, 1 power iteration, batch 16", "step_map (the default before frobenius_x0)")}
 

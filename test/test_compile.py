@@ -144,7 +144,7 @@ def test_calls_below_min_batch_stay_eager():
         calls.append(args[0].shape[0])
         return actor.denoiser(*args)
 
-    actor.__dict__["_compiled_denoiser"] = compiled  # stands in for the compiled graph: records the calls it takes
+    actor.__dict__["_compiled"]["denoiser"] = compiled  # stands in for the compiled graph: records the calls it takes
     with torch.no_grad():
         actor.sample(torch.randn(5), num_samples=4)  # 4 rows: eager
         assert calls == []
@@ -167,14 +167,14 @@ def test_sampling_without_grad_runs_the_whole_solver_loop_compiled():
     actor = _actor(num_extra_steps=2)
     eager = copy.deepcopy(actor)
     actor.compile_denoiser(min_batch=1000)  # no per-call graphs: every compiled call below is the loop's
-    solve = actor.__dict__["_compiled_solve"]
+    solve = actor.__dict__["_compiled"]["solve"]
     calls = []
 
     def recording(cond, x, ts, solver):
         calls.append((x.shape[0], solver))
         return solve(cond, x, ts, solver)
 
-    actor.__dict__["_compiled_solve"] = recording
+    actor.__dict__["_compiled"]["solve"] = recording
     obs = torch.randn(5)
     for solver in ("dpmsolver++_2m", "ddim", "euler"):
         noise = torch.randn(1, 3)

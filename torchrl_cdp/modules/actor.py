@@ -241,22 +241,26 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         """Raw backbone output on flattened actions ``[B, D]``, times ``[B]`` and conditions ``[B, C]``
         (through the compiled backbone after :meth:`compile_denoiser`, except inside :meth:`eager_denoiser`
         and ``torch.func`` transforms)."""
-        compiled = self.__dict__.get("_compiled_denoiser")
-        if (compiled is not None and noisy_flat.shape[0] >= self.__dict__["_compiled_min_batch"]
-                and self._compiled_path_allowed()):
+        compiled = self._compiled_graph("denoiser")
+        if compiled is not None and noisy_flat.shape[0] >= self.__dict__["_compiled"]["min_batch"]:
             return compiled(noisy_flat, t, cond)
         return self.denoiser(noisy_flat, t, cond)
 
-    def _compiled_path_allowed(self) -> bool:
-        """Not inside :meth:`eager_denoiser`, another compiled graph or a ``torch.func`` transform."""
-        return (not self.__dict__.get("_eager_depth") and not torch.compiler.is_compiling()
-                and not torch._C._are_functorch_transforms_active())
+    def _compiled_graph(self, name: str, *, in_eager_context: bool = False):
+        """The compiled callable ``name`` of :meth:`compile_denoiser` (``"denoiser"``, ``"solve"``, ``"jacobian"``),
+        or ``None``: not compiled, inside another compiled graph or a ``torch.func`` transform, or (unless
+        ``in_eager_context``) inside :meth:`eager_denoiser`."""
+        compiled = self.__dict__.get("_compiled", {}).get(name)
+        if (compiled is None or torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active()
+                or (self.__dict__.get("_eager_depth") and not in_eager_context)):
+            return None
+        return compiled
 
     def _solve(self, cond: torch.Tensor | None, x: torch.Tensor, ts: torch.Tensor, solver: str) -> torch.Tensor:
-        """The deterministic solver loop of :meth:`sample` (then the Diffusion-X steps), what
-        :meth:`compile_denoiser` compiles as one graph."""
+        """The deterministic solver loop (DDPM without its step noise, its mean map), then the Diffusion-X steps:
+        :meth:`sampler_map`, and what :meth:`compile_denoiser` compiles as one graph for :meth:`sample`."""
         x0_fn = self.x0_fn(cond)
-        x = get_sampler(solver)(x0_fn, x, ts, self.schedule)
+        x = get_sampler(solver)(x0_fn, x, ts, self.schedule, **({"noise": False} if solver == "ddpm" else {}))
         if self.num_extra_steps:
             x = diffusion_x_steps(x0_fn, x, ts[-1], self.num_extra_steps)
         return x
@@ -265,9 +269,8 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         """Run the backbone through :func:`torch.compile` (``dynamic=False`` unless given) from now on; returns ``self``.
 
         Two kinds of graphs: (1) the backbone alone, for calls of at least ``min_batch`` rows with or without
-        grad (the diffusion loss's forward and backward); smaller calls stay eager, since a compiled call first
-        checks the guards of every graph compiled for this backbone, which made one-state calls 15-20% slower
-        in ``benchmarks/bench_step.py``. (2) With ``sampler=True``, a :meth:`sample` call without grad
+        grad (the diffusion loss's forward and backward); smaller calls stay eager: there the kernels are not where the
+        time goes, and a compiled call first checks the guards of every graph compiled for this backbone. (2) With ``sampler=True``, a :meth:`sample` call without grad
         (evaluation, candidates, the losses' target actions) runs its whole solver loop, and the Diffusion-X
         steps, as one graph, for any number of rows (one state included); DDPM (fresh noise at every step) and
         ``return_trajectory`` take the per-call path.
@@ -280,7 +283,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         the backbone twice (backbones without ``forward_with_jacobian``, the matrix-free estimator, the
         sampler-wide penalties), which compiled graphs do not support, it runs the eager backbone
         (:meth:`eager_denoiser`; ``torch.func`` transforms always do). Each new input shape, grad mode, solver
-        or step count compiles once (seconds on a CPU; about 15 s for 15 unrolled solver steps). Copies
+        or step count compiles once (seconds on a CPU, longer for the unrolled solver loop). Copies
         (``copy.deepcopy``, pickling) are not compiled: call this on the copy. ``benchmarks/bench_step.py``
         (the ``*_compiled`` cases; docs/benchmarks.md) measures what it buys.
 
@@ -298,17 +301,19 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         if isinstance(min_batch, bool) or not isinstance(min_batch, int) or min_batch < 1:
             raise ValueError(f"min_batch must be a positive int (the fewest rows a compiled call takes), got {min_batch!r}")
         kwargs = {"dynamic": False, **compile_kwargs}
-        self.__dict__["_compiled_min_batch"] = min_batch
-        self.__dict__["_compiled_denoiser"] = torch.compile(self.denoiser, **kwargs)
-        self.__dict__["_compiled_solve"] = torch.compile(self._solve, **kwargs) if sampler else None
-        self.__dict__["_compiled_jacobian"] = (torch.compile(self._action_jacobian, **kwargs)
-                                               if callable(getattr(self.denoiser, "forward_with_jacobian", None)) else None)
+        self.__dict__["_compiled"] = {
+            "min_batch": min_batch, "denoiser": torch.compile(self.denoiser, **kwargs),
+            "solve": torch.compile(self._solve, **kwargs) if sampler else None,
+            "jacobian": torch.compile(self._action_jacobian, **kwargs) if self._has_tangent_jacobian() else None}
         return self
+
+    def _has_tangent_jacobian(self) -> bool:
+        return callable(getattr(self.denoiser, "forward_with_jacobian", None))
 
     @property
     def denoiser_compiled(self) -> bool:
         """Whether :meth:`compile_denoiser` was called on this actor."""
-        return self.__dict__.get("_compiled_denoiser") is not None
+        return "_compiled" in self.__dict__
 
     @contextlib.contextmanager
     def eager_denoiser(self):
@@ -322,11 +327,8 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state.pop("_compiled_denoiser", None)  # a compiled graph is not copied or pickled (see compile_denoiser)
+        state.pop("_compiled", None)  # compiled graphs are not copied or pickled (see compile_denoiser)
         state.pop("_eager_depth", None)
-        state.pop("_compiled_min_batch", None)
-        state.pop("_compiled_solve", None)
-        state.pop("_compiled_jacobian", None)
         return state
 
     def eps_from_condition(self, noisy_flat, t, cond):
@@ -350,15 +352,13 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         ``None`` for a backbone without it (the contraction term then differentiates twice with autograd)."""
         if kind not in ("x0", "eps"):
             raise ValueError(f"kind must be 'x0' or 'eps', got {kind!r}")
-        if not callable(getattr(self.denoiser, "forward_with_jacobian", None)):
+        if not self._has_tangent_jacobian():
             return None
-        compiled = self.__dict__.get("_compiled_jacobian")
-        if compiled is not None and not torch.compiler.is_compiling() and not torch._C._are_functorch_transforms_active():
-            return compiled(kind, noisy_flat, t, cond)
-        return self._action_jacobian(kind, noisy_flat, t, cond)
+        compiled = self._compiled_graph("jacobian", in_eager_context=True)  # first order: compiled even there
+        return (compiled or self._action_jacobian)(kind, noisy_flat, t, cond)
 
     def _action_jacobian(self, kind, noisy_flat, t, cond):
-        out, jac = self.denoiser.forward_with_jacobian(noisy_flat, t, cond)
+        _, jac = self.denoiser.forward_with_jacobian(noisy_flat, t, cond)
         if (kind == "x0") == (self.prediction == "sample"):
             return jac
         # the other quantity: x0 = (a - sigma eps) / alpha, eps = (a - alpha x0) / sigma
@@ -443,9 +443,8 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         sampler = get_sampler(solver)
         ts = self._time_grid(self.num_steps if num_steps is None else num_steps, x.dtype, x.device)
         ts = ts.clone() if return_trajectory else ts  # the trajectory hands ts to the caller
-        compiled = self.__dict__.get("_compiled_solve")
-        if (compiled is not None and solver != "ddpm" and not return_trajectory and not torch.is_grad_enabled()
-                and self._compiled_path_allowed()):
+        compiled = self._compiled_graph("solve")
+        if compiled is not None and solver != "ddpm" and not return_trajectory and not torch.is_grad_enabled():
             x, traj = compiled(cond, x, ts, solver), None  # the whole solver loop as one graph (compile_denoiser)
         else:
             x0_fn = self.x0_fn(cond)
@@ -491,13 +490,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         ``[B, D]``, for encoded conditions ``cond`` ``[B, C]``: the actor's solver on its grid, then the
         Diffusion-X steps; DDPM without its step noise (its mean map); no clamping to the action bounds. What
         the ``end_to_end`` contraction penalty differentiates (:func:`torchrl_cdp.objectives.common.contraction_term`)."""
-        ts = self._time_grid(self.num_steps, noise.dtype, noise.device)
-        x0_fn = self.x0_fn(cond)
-        extra = {"noise": False} if self.solver == "ddpm" else {}
-        x = get_sampler(self.solver)(x0_fn, noise, ts, self.schedule, **extra)
-        if self.num_extra_steps:
-            x = diffusion_x_steps(x0_fn, x, ts[-1], self.num_extra_steps)
-        return x
+        return self._solve(cond, noise, self._time_grid(self.num_steps, noise.dtype, noise.device), self.solver)
 
     def sampler_states(self, cond: torch.Tensor | None, noise: torch.Tensor, *, num_steps: int | None = None,
                        solver: str | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
