@@ -244,13 +244,14 @@ def _tensors(state, prefix=""):
 
 def test_runs_made_before_the_switch_resume_under_their_row():
     current = EXAMPLE.OmegaConf.to_container(compose_config(["algo=cdp_dit"]), resolve=True)
-    # the config of that script: no algo, GMM, UNet or time grid keys, the contraction settings under loss
-    old = {key: value for key, value in current.items() if key not in ("algo", "gmm", "contraction")}
+    # the config of that script: no algo, GMM, UNet, time grid or compile keys, the contraction settings under loss
+    old = {key: value for key, value in current.items() if key not in ("algo", "gmm", "contraction", "compile")}
     old["network"] = {k: v for k, v in current["network"].items() if k not in ("unet", "time_spacing")}
     legacy = {new: old_key for old_key, new in LEGACY_CONTRACTION_KEYS.items() if old_key != "num_probes"}
     old["loss"] = {**current["loss"], **{legacy[k]: v for k, v in current["contraction"].items() if k in legacy}}
     upgraded = EXAMPLE.upgrade_legacy_config(old, current)
     assert upgraded["algo"] == current["algo"] and upgraded["network"]["time_spacing"] == "logsnr"
+    assert upgraded["compile"] == {"networks": False}  # it ran eagerly
     assert config_differences(upgraded, current) == []
     assert "algo" not in old  # the checkpoint's own dict is left as it was
     # a run labelled by its coefficient and denoiser when the current row is not a diffusion row

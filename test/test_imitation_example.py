@@ -153,6 +153,29 @@ def test_the_ema_actor_is_the_one_evaluated_and_it_lags_the_actor(smoke_run):
     assert (actor[weight] - ema[weight]).abs().max() < 0.1
 
 
+@pytest.mark.slow
+def test_compiled_networks_train_like_the_eager_run_and_evaluate(smoke_run, tmp_path, robomimic_root):
+    """compile.networks=true (the default row is CDP: the compiled backbone, the contraction term's compiled
+    tangent Jacobian, the EMA actor's compiled sampler at evaluation): the same seed as the eager smoke run logs
+    the same first losses to float rounding, finite values throughout, and evaluates."""
+    run_dir = tmp_path / "compiled"
+    proc = run_script([f"hydra.run.dir={run_dir}", "optim.gradient_steps=40", "logger.log_interval=10",
+                       "logger.eval_iter=20", "logger.checkpoint_interval=20", "seed=0", "compile.networks=true"],
+                      robomimic_root)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    compiled, eager = read_scalars(run_dir), read_scalars(smoke_run[0])
+    for name in ("train/loss_diffusion", "train/loss_contraction"):
+        assert [step for step, _ in compiled[name]] == [step for step, _ in eager[name]] == [10, 20, 30, 40]
+        assert all(math.isfinite(value) for _, value in compiled[name]), (name, compiled[name])
+        # the first 10 steps: the same batches, times and noise; only the kernels differ
+        assert compiled[name][0][1] == pytest.approx(eager[name][0][1], rel=1e-3), name
+    assert [step for step, _ in compiled["eval/success_rate"]] == [20, 40]
+    assert all(math.isfinite(value) for _, value in compiled["eval/sampler_sensitivity"])
+    state = load_checkpoint(run_dir / "checkpoints" / "ckpt_00000040.pt")
+    assert state["config"]["compile"] == {"networks": True}
+    assert not any("compiled" in key or "_orig_mod" in key for key in state["loss"])  # the modules' own parameters
+
+
 def _resume_common(run_dir):
     return [f"hydra.run.dir={run_dir}", "seed=1", "optim.lr_schedule=constant", "logger.log_interval=10",
             "logger.eval_iter=60", "logger.checkpoint_interval=10"]

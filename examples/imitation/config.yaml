@@ -99,6 +99,12 @@ loss:
   ema_every: 1            # update the EMA every this many steps ...
   ema_start: 500          # ... and before this step it follows the actor
 
+compile:
+  networks: false         # torch.compile the diffusion actor's backbone (training and the EMA actor's sampler; the
+                          # contraction term's double backward stays eager): 1.19x on the CDP-Unet step, 1.03-1.10x
+                          # on the residual-MLP step at lift (docs/benchmarks.md, "Compiled networks"); each new
+                          # batch shape compiles once (seconds to a minute); DDPM rows sample eagerly
+
 logger:
   backend: csv            # csv (run folder/logs), tensorboard, wandb, or "" for none
   project_name: torchrl_cdp

@@ -75,7 +75,7 @@ from torchrl_cdp.training import config_value as _get
 from torchrl_cdp.training import contraction_coef
 
 # settings a resumed run may change; any other difference from the checkpoint's config is an error
-RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "network.device", "network.num_threads",
+RESUMABLE_KEYS = ("resume", "optim.gradient_steps", "logger.", "compile.", "network.device", "network.num_threads",
                   "env.serial", "replay_buffer.root", "replay_buffer.scratch_dir")
 # the panels of training_curves.png: (title, metrics drawn in it)
 PANELS = (
@@ -300,7 +300,19 @@ def upgrade_legacy_config(saved: dict, current: dict) -> dict:
         saved["network"].setdefault("time_spacing", "logsnr")
         saved["network"].setdefault("unet", _get(current, "network.unet"))
         saved.setdefault("gmm", current.get("gmm"))
+    if "compile" not in saved:  # before compile.networks existed every run was eager
+        saved = {**saved, "compile": {"networks": False}}
     return runs.upgrade_saved_config(saved, current)
+
+
+def compile_networks(actor: nn.Module, ema_actor: nn.Module) -> None:
+    """``compile.networks=true``: the diffusion actor's backbone through ``torch.compile``
+    (``ContractiveDiffusionActor.compile_denoiser``): the training actor's (the loss's forward and backward) and the
+    EMA copy's, whose sampler runs the evaluation (the copy is made before, and copies are not compiled). The
+    observation encoder stays eager; ``bc_gmm`` rows have no backbone to compile and run as they are."""
+    for module in (actor, ema_actor):
+        if isinstance(module, ContractiveDiffusionActor):
+            module.compile_denoiser()
 
 
 # --- evaluation -------------------------------------------------------------------------------------------
@@ -495,6 +507,8 @@ def train(cfg: DictConfig, config: dict, procs: Processes, device: torch.device)
                                              dataset.obs_dim, encoder, device)
     ema = EMA(actor, decay=cfg.loss.ema_decay, update_after_step=cfg.loss.ema_start, update_every=cfg.loss.ema_every)
     ema.module.eval()  # no random crops when acting
+    if cfg.compile.networks:
+        compile_networks(actor, ema.module)
     policy = EnvUnitsPolicy(ema.module, obs_stats, action_normalizer)
 
     # --- optimiser: Adam, warm-up then cosine decay to 0 at gradient_steps (closed form in the step) ---
