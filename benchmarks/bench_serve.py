@@ -12,9 +12,14 @@ lost / wrong counts. ``--config`` picks the randomly initialised policy, exporte
   (d_model 64, 2 layers), 15 steps; skipped with the reason when ``export_policy`` refuses it;
 - ``all``: both, one after the other.
 
+``--compile on`` serves (and times the direct baseline) with the sampler compiled (``python -m torchrl_cdp.serve
+--compile``, ``DeployedPolicy.compile_sampler``); ``--compile both`` runs each config eager, then compiled
+(``<config>_compiled``), side by side in one run.
+
     python benchmarks/bench_serve.py --clients 4 --requests 200
     python benchmarks/bench_serve.py --config all --clients 4 --out benchmarks/results_serve.json
     python benchmarks/bench_serve.py --clients 8 --requests 100 --rate 50   # 50 Hz control loops
+    python benchmarks/bench_serve.py --config all --compile both --out benchmarks/results_serve_compiled.json
 """
 from __future__ import annotations
 
@@ -81,11 +86,12 @@ def run_client(client: int, port: int, requests: int, warmup: int, rate: float, 
     results.put({"client": client, "latencies": latencies, "server_ms": server_ms, "actions": actions, "lost": lost})
 
 
-def start_server(policy_path: Path, args) -> tuple[subprocess.Popen, int]:
+def start_server(policy_path: Path, args, compiled: bool = False) -> tuple[subprocess.Popen, int]:
     from torchrl_cdp.serve.launch import launch_server
 
     return launch_server(policy_path, "--deterministic", "--max-batch", str(args.max_batch), "--batch-window-ms",
-                         str(args.batch_window_ms), "--num-threads", str(args.threads), cwd=REPO)
+                         str(args.batch_window_ms), "--num-threads", str(args.threads),
+                         *(["--compile"] if compiled else []), cwd=REPO)
 
 
 def percentiles(values) -> dict[str, float]:
@@ -119,8 +125,9 @@ def make_policy(config: str, folder: Path, num_steps: int) -> Path:
     return export_policy(actor, folder / f"{config}.safetensors", metadata={"bench": "serve", "config": config})
 
 
-def run_config(name: str, policy_path: Path, args) -> dict:
-    """Serve ``policy_path``, drive it with the clients, print and return the numbers."""
+def run_config(name: str, policy_path: Path, args, compiled: bool = False) -> dict:
+    """Serve ``policy_path`` (its sampler compiled with ``compiled``), drive it with the clients, print and return
+    the numbers."""
     import torch
 
     from torchrl_cdp.export import load_policy
@@ -128,6 +135,8 @@ def run_config(name: str, policy_path: Path, args) -> dict:
     from torchrl_cdp.serve.protocol import observation_layout
 
     policy = load_policy(policy_path)
+    if compiled:
+        policy.compile_sampler()
     layout, _ = observation_layout(policy)
 
     # the in-process baseline: one observation through the policy, no network
@@ -141,7 +150,7 @@ def run_config(name: str, policy_path: Path, args) -> dict:
         direct.append(1000 * (time.perf_counter() - start))
 
     load_before = os.getloadavg()
-    server, port = start_server(policy_path, args)
+    server, port = start_server(policy_path, args, compiled)
     try:
         context = mp.get_context("fork")  # children only run the client: numpy, msgpack, websockets
         results = context.Queue()
@@ -193,10 +202,10 @@ def run_config(name: str, policy_path: Path, args) -> dict:
         print(f"[{name}] server total_ms:     p50 {server_p['p50']:.2f} ms, p99 {server_p['p99']:.2f} ms "
               f"(queue p50 {queue_p['p50']:.2f} ms, policy call p50 {infer_p['p50']:.2f} ms); "
               f"{stats['batches']} batches, mean {stats['mean_batch_rows']:.2f} rows, max {stats['max_batch_rows']}")
-        if name == "lowdim":
+        if name.startswith("lowdim"):
             verdict = "PASS" if client_p["p99"] < TARGET_P99_MS and lost == wrong == 0 else "FAIL"
             print(f"[{name}] target p99 < {TARGET_P99_MS:.0f} ms with no lost or wrong reply: {verdict}")
-    return {"observation": obs, "action": list(policy.action_shape), "lost": lost, "wrong": wrong,
+    return {"observation": obs, "action": list(policy.action_shape), "compiled": compiled, "lost": lost, "wrong": wrong,
             "requests": total, "wall_s": wall, "client_ms": client_p, "server_ms": server_p,
             "server_queue_ms": queue_p, "server_infer_ms": infer_p, "direct_ms": direct_p, "server_stats": stats,
             "load_average": [load_before[0], load_after[0]], "torch": torch.__version__}
@@ -214,6 +223,8 @@ def main() -> None:
     parser.add_argument("--max-batch", type=int, default=32)
     parser.add_argument("--batch-window-ms", type=float, default=2.0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the server (and the direct baseline)")
+    parser.add_argument("--compile", choices=["off", "on", "both"], default="off",
+                        help="the sampler compiled (server --compile, and the direct baseline); both: eager, then compiled")
     parser.add_argument("--machine", default=None, help="a description of the machine, stored with the results")
     parser.add_argument("--out", type=Path, default=None, help="write the numbers as JSON")
     args = parser.parse_args()
@@ -234,7 +245,9 @@ def main() -> None:
                 print(f"[{name}] skipped: {reason}")
                 numbers[name] = {"skipped": reason}
                 continue
-            numbers[name] = run_config(name, policy_path, args)
+            for compiled in {"off": (False,), "on": (True,), "both": (False, True)}[args.compile]:
+                key = f"{name}_compiled" if compiled else name
+                numbers[key] = run_config(key, policy_path, args, compiled)
     if args.out:
         args.out.write_text(json.dumps({
             "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},

@@ -296,6 +296,29 @@ def test_numpy_single_batch_and_samples(tmp_path):
         policy(np.array(["a"] * 5))
 
 
+@pytest.mark.parametrize("kind", ["residual_mlp", "image_dit"])
+def test_compiled_sampler_gives_the_eager_actions_for_any_batch_without_compiling_again(tmp_path, kind):
+    from torch._dynamo.utils import counters
+
+    path = export_policy(_actor(kind), tmp_path / "p.safetensors")
+    eager, compiled = load_policy(path), load_policy(path).compile_sampler()  # compiles its graphs here
+    assert compiled.sampler_compiled and not eager.sampler_compiled
+    graphs = counters["stats"]["unique_graphs"]
+    for batch in ((), (1,), (3,), (2, 2)):  # a single state, batches, and a batch shape of its own
+        obs = _raw_observation(eager, batch=batch, seed=len(batch))
+        np.testing.assert_allclose(compiled(obs, deterministic=True), eager(obs, deterministic=True), atol=1e-4)
+        noise = torch.randn(math.prod(batch) * 4, math.prod(eager.action_shape),
+                            generator=torch.Generator().manual_seed(1))
+        np.testing.assert_allclose(compiled(obs, num_samples=4, noise=noise), eager(obs, num_samples=4, noise=noise),
+                                   atol=1e-4)
+    assert counters["stats"]["unique_graphs"] == graphs, "a request compiled a new graph after the warm-up"
+
+
+def test_compile_sampler_leaves_a_gmm_policy_as_it_is(tmp_path):
+    policy = load_policy(export_policy(_actor("gmm"), tmp_path / "p.safetensors"))
+    assert policy.compile_sampler() is policy and not policy.sampler_compiled
+
+
 def test_deterministic_modes(tmp_path):
     path = export_policy(_actor("dql_mlp"), tmp_path / "p.safetensors")
     policy = load_policy(path)

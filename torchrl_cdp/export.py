@@ -446,6 +446,34 @@ class DeployedPolicy(TensorDictModuleBase):
         action = self.denormalize_action(action)
         return action.cpu().numpy().astype(np.float32, copy=False) if as_numpy else action.to(**out)
 
+    def compile_sampler(self, *, warm_up: bool = True, **compile_kwargs) -> "DeployedPolicy":
+        """Run a diffusion policy's sampler through :func:`torch.compile` from now on; returns ``self``.
+
+        :meth:`ContractiveDiffusionActor.compile_denoiser` with ``dynamic=True`` unless ``compile_kwargs`` say
+        otherwise: one graph for a single action and one for every other batch, so a server's micro-batches of any
+        size do not compile again. With ``warm_up`` both compile now, by two deterministic calls on zero
+        observations, so that the first request does not wait for them (seconds to tens of seconds on a CPU). The
+        actions are the eager sampler's to float rounding. A GMM policy has no sampler and is returned as it is;
+        a DDPM policy (fresh noise at every step) samples step by step with the backbone compiled for calls of
+        16 rows or more.
+
+        Example:
+            >>> policy = load_policy("policy.safetensors").compile_sampler()  # doctest: +SKIP
+        """
+        if self.kind != "diffusion":
+            return self
+        self.actor.compile_denoiser(**{"dynamic": True, **compile_kwargs})
+        if warm_up:
+            for batch in (1, 2):
+                self.act({key: np.zeros((batch, *shape), dtype=np.dtype(dtype))
+                          for key, (shape, dtype) in self.observation_spec.items()}, deterministic=True)
+        return self
+
+    @property
+    def sampler_compiled(self) -> bool:
+        """Whether :meth:`compile_sampler` was called (always ``False`` for a GMM policy)."""
+        return self.kind == "diffusion" and self.actor.denoiser_compiled
+
     def _condition(self, flat: dict, count: int):
         if len(flat) == 1 and self.actor_reads_tensor:
             return next(iter(flat.values()))

@@ -445,7 +445,10 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         ts = ts.clone() if return_trajectory else ts  # the trajectory hands ts to the caller
         compiled = self._compiled_graph("solve")
         if compiled is not None and solver != "ddpm" and not return_trajectory and not torch.is_grad_enabled():
-            x, traj = compiled(cond, x, ts, solver), None  # the whole solver loop as one graph (compile_denoiser)
+            # the whole solver loop as one graph (compile_denoiser); views (an observation reshaped, a caller's
+            # noise) would make it guard on their bases' shapes and strides, and compile again for each layout
+            cond, x = (t if t is None or t._base is None else t.clone() for t in (cond, x))
+            x, traj = compiled(cond, x, ts, solver), None
         else:
             x0_fn = self.x0_fn(cond)
             # DDPM draws noise at every step: seed it with ``generator``, and keep it off outside RANDOM

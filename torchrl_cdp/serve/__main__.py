@@ -11,6 +11,7 @@ import logging
 import os
 import signal
 import sys
+import time
 
 from .server import (DEFAULT_HOST, DEFAULT_MAX_BATCH, DEFAULT_MAX_CONNECTIONS, DEFAULT_MAX_MESSAGE_BYTES, DEFAULT_PORT,
                      TOKEN_ENV, PolicyServer, ServeConfigError, check_bind_address)
@@ -38,6 +39,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "(default %(default)s)")
     parser.add_argument("--deterministic", action="store_true",
                         help="start the solver from the zero latent unless a request asks otherwise")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile a diffusion policy's sampler before listening (tens of seconds once; "
+                             "then each call is faster, the same actions to float rounding)")
     parser.add_argument("--device", default="cpu", help="torch device of the policy (default %(default)s)")
     parser.add_argument("--num-threads", type=int, default=None,
                         help="torch.set_num_threads (default: torch's; 1 suits small policies on busy CPUs)")
@@ -64,6 +68,14 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.num_threads)
     try:
         policy = load_policy(args.policy, device=args.device)
+        if args.compile:
+            started = time.perf_counter()
+            policy.compile_sampler()
+            log = logging.getLogger("torchrl_cdp.serve")
+            if policy.sampler_compiled:
+                log.info("sampler compiled in %.1f s", time.perf_counter() - started)
+            else:
+                log.info("--compile: a %s policy has no sampler to compile; serving it as it is", policy.kind)
         server = PolicyServer(policy, host=args.host, port=args.port, token=args.token, max_batch=args.max_batch,
                               max_message_bytes=args.max_message_bytes, max_connections=args.max_connections,
                               batch_window_ms=args.batch_window_ms,
