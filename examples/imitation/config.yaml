@@ -101,8 +101,9 @@ loss:
 
 compile:
   networks: false         # torch.compile the diffusion actor's backbone (training and the EMA actor's sampler; the
-                          # contraction term's double backward stays eager): 1.19x on the CDP-Unet step, 1.03-1.10x
-                          # on the residual-MLP step at lift (docs/benchmarks.md, "Compiled networks"); each new
+                          # contraction term's double backward stays eager): 1.19x on the UNet's step without the
+                          # term, 1.03-1.10x on the residual-MLP step at lift (docs/benchmarks.md, "Compiled
+                          # networks"), nothing measurable end to end on cdp_unet (docs/examples.md); each new
                           # batch shape compiles once (seconds to a minute); DDPM rows sample eagerly
 
 logger:
