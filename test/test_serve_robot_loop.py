@@ -33,7 +33,7 @@ def test_robot_loop_smoke(tmp_path, capsys):
     assert result["chunk_queries"] == 4 and result["chunk_latency_ms"]["count"] == 4
     assert result["episode_lengths"] == [10] and 0 < result["chunk_latency_ms"]["p50"] < 10_000
     assert json.loads((tmp_path / "result.json").read_text())["chunk_queries"] == 4
-    # the same policy file, given with --policy and temporal ensembling: a query every step
+    # the same policy file, given with --policy, temporal ensembling and a compiled server: a query every step
     again = example.main(["--policy", str(out), "--action-steps", "1", "--temporal-ensemble", "0.01",
-                          "--max-steps", "5"])
+                          "--max-steps", "5", "--compile"])
     assert again["chunk_queries"] == 5 and again["temporal_ensemble"] == 0.01

@@ -58,6 +58,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--max-steps", type=int, default=200, help="steps per episode (the paper: 400)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
+    parser.add_argument("--compile", action="store_true",
+                        help="serve with the sampler compiled (python -m torchrl_cdp.serve --compile)")
     return parser.parse_args(argv)
 
 
@@ -103,9 +105,9 @@ def train_policy(args) -> Path:
 
 # --- (2) the server, as a robot would reach it: another process, loopback ---------------------------------
 
-def start_server(policy_path: Path) -> tuple[subprocess.Popen, int]:
+def start_server(policy_path: Path, compiled: bool = False) -> tuple[subprocess.Popen, int]:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
-    return launch_server(policy_path, env=env)
+    return launch_server(policy_path, *(["--compile"] if compiled else []), env=env)
 
 
 def percentiles(values) -> dict[str, float]:
@@ -165,7 +167,7 @@ def main(argv=None) -> dict:
     if len(policy.action_shape) != 2 or len(policy.observation_shape) != 2:
         raise SystemExit(f"{policy_path}: expected a chunked policy with observation history (observation "
                          f"[obs_steps, dim] -> action [horizon, dim]), got {policy!r}")
-    server, port = start_server(policy_path)
+    server, port = start_server(policy_path, args.compile)
     try:
         result = run_episodes(args, port)
     finally:
