@@ -187,3 +187,22 @@ def test_sampling_without_grad_runs_the_whole_solver_loop_compiled():
         actor.sample(obs, return_trajectory=True)
     actor.sample(obs)  # grad enabled
     assert len(calls) == 3
+
+
+def test_compiled_sampler_does_not_compile_again_for_views_of_other_layouts():
+    """An observation that is a view (a slice of a larger buffer, a history reshaped) and a caller's noise view
+    reach the compiled solver loop as plain tensors: other bases of the same shape reuse the graph."""
+    from torch._dynamo.utils import counters
+
+    actor = _actor()
+    eager = copy.deepcopy(actor)
+    actor.compile_denoiser()
+    buffers = [torch.randn(4, 5), torch.randn(8, 10)[::2, 3:8], torch.randn(2, 4, 5)[1], torch.randn(20).reshape(4, 5)]
+    noise_bases = [torch.randn(4, 3), torch.randn(12)[None].reshape(4, 3), torch.randn(4, 6)[:, ::2]]
+    with torch.no_grad():
+        actor.sample(buffers[0], noise=noise_bases[0])
+        graphs = counters["stats"]["unique_graphs"]
+        for obs in buffers:
+            for noise in noise_bases:
+                torch.testing.assert_close(actor.sample(obs, noise=noise), eager.sample(obs, noise=noise), **TOL)
+    assert counters["stats"]["unique_graphs"] == graphs
