@@ -296,21 +296,28 @@ def test_numpy_single_batch_and_samples(tmp_path):
         policy(np.array(["a"] * 5))
 
 
-@pytest.mark.parametrize("kind", ["residual_mlp", "image_dit"])
+@pytest.mark.parametrize("kind", ["residual_mlp", "image_dit", "unet"])
 def test_compiled_sampler_gives_the_eager_actions_for_any_batch_without_compiling_again(tmp_path, kind):
+    """The solver loop compiled (residual MLP, image DiT), or the per-step backbone (the UNet's DDPM)."""
     from torch._dynamo.utils import counters
 
     path = export_policy(_actor(kind), tmp_path / "p.safetensors")
     eager, compiled = load_policy(path), load_policy(path).compile_sampler()  # compiles its graphs here
     assert compiled.sampler_compiled and not eager.sampler_compiled
     graphs = counters["stats"]["unique_graphs"]
-    for batch in ((), (1,), (3,), (2, 2)):  # a single state, batches, and a batch shape of its own
+
+    def both(obs, **kwargs):  # DDPM's step noise comes from torch's generator: the same draws for both
+        torch.manual_seed(3)
+        out = compiled(obs, **kwargs)
+        torch.manual_seed(3)
+        return out, eager(obs, **kwargs)
+
+    for batch in ((), (1,), (3,), (2, 2), (5, 4)):  # a single state, batches, batch shapes of their own
         obs = _raw_observation(eager, batch=batch, seed=len(batch))
-        np.testing.assert_allclose(compiled(obs, deterministic=True), eager(obs, deterministic=True), atol=1e-4)
+        np.testing.assert_allclose(*both(obs, deterministic=True), atol=1e-4)
         noise = torch.randn(math.prod(batch) * 4, math.prod(eager.action_shape),
                             generator=torch.Generator().manual_seed(1))
-        np.testing.assert_allclose(compiled(obs, num_samples=4, noise=noise), eager(obs, num_samples=4, noise=noise),
-                                   atol=1e-4)
+        np.testing.assert_allclose(*both(obs, num_samples=4, noise=noise), atol=1e-4)
     assert counters["stats"]["unique_graphs"] == graphs, "a request compiled a new graph after the warm-up"
 
 

@@ -451,10 +451,10 @@ class DeployedPolicy(TensorDictModuleBase):
 
         :meth:`ContractiveDiffusionActor.compile_denoiser` with ``dynamic=True`` unless ``compile_kwargs`` say
         otherwise: one graph for a single action and one for every other batch, so a server's micro-batches of any
-        size do not compile again. With ``warm_up`` both compile now, by two deterministic calls on zero
-        observations, so that the first request does not wait for them (seconds to tens of seconds on a CPU). The
-        actions are the eager sampler's to float rounding. A GMM policy has no sampler and is returned as it is;
-        a DDPM policy (fresh noise at every step) samples step by step with the backbone compiled for calls of
+        size do not compile again. With ``warm_up`` they compile now, by deterministic calls on zero observations
+        (1, 2 and 16 of them), so that the first request does not wait for them (seconds to tens of seconds on a
+        CPU). The actions are the eager sampler's to float rounding. A GMM policy has no sampler and is returned as
+        it is; a DDPM policy (fresh noise at every step) samples step by step, its backbone compiled for calls of
         16 rows or more.
 
         Example:
@@ -464,7 +464,7 @@ class DeployedPolicy(TensorDictModuleBase):
             return self
         self.actor.compile_denoiser(**{"dynamic": True, **compile_kwargs})
         if warm_up:
-            for batch in (1, 2):
+            for batch in (1, 2, 16):  # one row; any other count; 16: the per-step backbone graph (DDPM)
                 self.act({key: np.zeros((batch, *shape), dtype=np.dtype(dtype))
                           for key, (shape, dtype) in self.observation_spec.items()}, deterministic=True)
         return self

@@ -66,6 +66,13 @@ def _as_shape(dim, name) -> tuple[int, ...]:
     return shape
 
 
+def _plain(*tensors):
+    """``tensors`` with every view replaced by a copy, for a compiled graph's inputs: a view (an observation
+    reshaped, a slice of a buffer, a caller's noise) makes the graph guard on its base's shape and strides, and
+    compile again for each new layout."""
+    return tuple(t if t is None or t._base is None else t.clone() for t in tensors)
+
+
 class ContractiveDiffusionActor(TensorDictModuleBase):
     """Diffusion policy ``pi(a | s)`` sampled with an ODE solver; the actor of CDP, EDP and DBC.
 
@@ -243,7 +250,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         and ``torch.func`` transforms)."""
         compiled = self._compiled_graph("denoiser")
         if compiled is not None and noisy_flat.shape[0] >= self.__dict__["_compiled"]["min_batch"]:
-            return compiled(noisy_flat, t, cond)
+            return compiled(*_plain(noisy_flat, t, cond))
         return self.denoiser(noisy_flat, t, cond)
 
     def _compiled_graph(self, name: str, *, in_eager_context: bool = False):
@@ -445,10 +452,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         ts = ts.clone() if return_trajectory else ts  # the trajectory hands ts to the caller
         compiled = self._compiled_graph("solve")
         if compiled is not None and solver != "ddpm" and not return_trajectory and not torch.is_grad_enabled():
-            # the whole solver loop as one graph (compile_denoiser); views (an observation reshaped, a caller's
-            # noise) would make it guard on their bases' shapes and strides, and compile again for each layout
-            cond, x = (t if t is None or t._base is None else t.clone() for t in (cond, x))
-            x, traj = compiled(cond, x, ts, solver), None
+            x, traj = compiled(*_plain(cond, x), ts, solver), None  # the whole solver loop as one graph
         else:
             x0_fn = self.x0_fn(cond)
             # DDPM draws noise at every step: seed it with ``generator``, and keep it off outside RANDOM
