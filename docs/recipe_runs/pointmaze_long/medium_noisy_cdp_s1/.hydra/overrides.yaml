@@ -1,0 +1,7 @@
+- dataset=pointmaze/medium
+- algo=cdp
+- seed=1
+- optim.gradient_steps=20000
+- compile.networks=true
+- logger.progress_bar=false
+- replay_buffer.action_noise=0.1

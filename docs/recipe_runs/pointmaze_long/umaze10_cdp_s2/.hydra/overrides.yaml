@@ -1,0 +1,7 @@
+- dataset=pointmaze/umaze
+- algo=cdp
+- seed=2
+- optim.gradient_steps=20000
+- compile.networks=true
+- logger.progress_bar=false
+- replay_buffer.data_fraction=0.1

@@ -1,0 +1,7 @@
+- dataset=pointmaze/umaze
+- algo=edp
+- seed=0
+- optim.gradient_steps=20000
+- compile.networks=true
+- logger.progress_bar=false
+- replay_buffer.action_noise=0.1
