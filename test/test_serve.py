@@ -392,30 +392,15 @@ def test_cli_serves_and_stops_on_signals(policy_path, policy, sig):
 def test_cli_compile_serves_the_eager_actions(policy_path, policy):
     """--compile: the sampler compiles before the server listens; replies of one and of several observations are
     the eager policy's actions to float rounding."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    env.pop(TOKEN_ENV, None)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "torchrl_cdp.serve", "--policy", str(policy_path), "--port", "0", "--deterministic",
-         "--num-threads", "1", "--log-every", "0", "--compile"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    process, port = _start_cli(policy_path, "--compile")
     try:
-        line = process.stdout.readline()
-        assert line.startswith("torchrl_cdp.serve: listening on ws://127.0.0.1:"), (line, process.stderr.read())
-        port = int(line.rsplit(":", 1)[1])
         with PolicyClient(LOOPBACK, port) as client:
             for obs in (np.linspace(-1, 1, OBS), np.linspace(-2, 2, 3 * OBS).reshape(3, OBS)):
                 np.testing.assert_allclose(client.infer({"observation": obs})["action"], _expected(policy, obs),
                                            atol=1e-4)
-        process.send_signal(signal.SIGTERM)
-        assert process.wait(timeout=20) == 0
-        stderr = process.stderr.read()
-        assert "sampler compiled in" in stderr, stderr
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
-        process.stdout.close()
-        process.stderr.close()
+        stderr = _stop_cli(process)
+    assert process.returncode == 0 and "sampler compiled in" in stderr, stderr
 
 
 def test_ipv6_loopback(policy):
