@@ -292,9 +292,9 @@ CONTRACTION_SIZES = {
     "robomimic": (LIFT, "residual_mlp"),
     "unet": (CAN_UNET, "unet"),
 }
-#: the settings timed at a size (default: every one); the UNet's chain forms would cost minutes per step
 #: the sizes whose default term is also timed with compiled networks (``compile_denoiser``)
 COMPILED_SIZES = ("d4rl", "robomimic", "unet")
+#: the settings timed at a size (default: every one); the UNet's chain forms would cost minutes per step
 SIZE_SETTINGS = {"unet": ("default", "batch 16", "every 4", "batch 32, every 4", "batch 16, every 4",
                           "matrix_free, 1 power iteration, batch 16", "step_map (the default before frobenius_x0)")}
 

@@ -446,25 +446,25 @@ class DeployedPolicy(TensorDictModuleBase):
         action = self.denormalize_action(action)
         return action.cpu().numpy().astype(np.float32, copy=False) if as_numpy else action.to(**out)
 
-    def compile_sampler(self, *, warm_up: bool = True, **compile_kwargs) -> "DeployedPolicy":
+    def compile_sampler(self, *, warm_up: bool = True, min_batch: int = 16, **compile_kwargs) -> "DeployedPolicy":
         """Run a diffusion policy's sampler through :func:`torch.compile` from now on; returns ``self``.
 
         :meth:`ContractiveDiffusionActor.compile_denoiser` with ``dynamic=True`` unless ``compile_kwargs`` say
         otherwise: one graph for a single action and one for every other batch, so a server's micro-batches of any
         size do not compile again. With ``warm_up`` they compile now, by deterministic calls on zero observations
-        (1, 2 and 16 of them), so that the first request does not wait for them (seconds to tens of seconds on a
-        CPU). The actions are the eager sampler's to float rounding. A GMM policy has no sampler and is returned as
-        it is; a DDPM policy (fresh noise at every step) samples step by step, its backbone compiled for calls of
-        16 rows or more.
+        (1, 2 and ``min_batch`` of them), so that the first request does not wait for them (seconds to tens of
+        seconds on a CPU). The actions are the eager sampler's to float rounding. A GMM policy has no sampler and is
+        returned as it is; a DDPM policy (fresh noise at every step) samples step by step, its backbone compiled for
+        calls of ``min_batch`` rows or more.
 
         Example:
             >>> policy = load_policy("policy.safetensors").compile_sampler()  # doctest: +SKIP
         """
         if self.kind != "diffusion":
             return self
-        self.actor.compile_denoiser(**{"dynamic": True, **compile_kwargs})
-        if warm_up:
-            for batch in (1, 2, 16):  # one row; any other count; 16: the per-step backbone graph (DDPM)
+        self.actor.compile_denoiser(min_batch, **{"dynamic": True, **compile_kwargs})
+        if warm_up:  # one row; any other count; the per-step backbone graph (DDPM)
+            for batch in sorted({1, 2, min_batch}):
                 self.act({key: np.zeros((batch, *shape), dtype=np.dtype(dtype))
                           for key, (shape, dtype) in self.observation_spec.items()}, deterministic=True)
         return self

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -66,11 +66,15 @@ def _as_shape(dim, name) -> tuple[int, ...]:
     return shape
 
 
-def _plain(*tensors):
-    """``tensors`` with every view replaced by a copy, for a compiled graph's inputs: a view (an observation
-    reshaped, a slice of a buffer, a caller's noise) makes the graph guard on its base's shape and strides, and
-    compile again for each new layout."""
-    return tuple(t if t is None or t._base is None else t.clone() for t in tensors)
+def _plain_inputs(compiled: Callable) -> Callable:
+    """``compiled`` called with every tensor argument that is a view replaced by a copy: a view (an observation
+    reshaped, a slice of a buffer, a caller's noise) makes a compiled graph guard on its base's shape and strides,
+    and compile again for each new layout."""
+
+    def call(*args):
+        return compiled(*(a.clone() if isinstance(a, torch.Tensor) and a._base is not None else a for a in args))
+
+    return call
 
 
 class ContractiveDiffusionActor(TensorDictModuleBase):
@@ -250,7 +254,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         and ``torch.func`` transforms)."""
         compiled = self._compiled_graph("denoiser")
         if compiled is not None and noisy_flat.shape[0] >= self.__dict__["_compiled"]["min_batch"]:
-            return compiled(*_plain(noisy_flat, t, cond))
+            return compiled(noisy_flat, t, cond)
         return self.denoiser(noisy_flat, t, cond)
 
     def _compiled_graph(self, name: str, *, in_eager_context: bool = False):
@@ -308,10 +312,14 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         if isinstance(min_batch, bool) or not isinstance(min_batch, int) or min_batch < 1:
             raise ValueError(f"min_batch must be a positive int (the fewest rows a compiled call takes), got {min_batch!r}")
         kwargs = {"dynamic": False, **compile_kwargs}
+
+        def compiled(fn):
+            return _plain_inputs(torch.compile(fn, **kwargs))
+
         self.__dict__["_compiled"] = {
-            "min_batch": min_batch, "denoiser": torch.compile(self.denoiser, **kwargs),
-            "solve": torch.compile(self._solve, **kwargs) if sampler else None,
-            "jacobian": torch.compile(self._action_jacobian, **kwargs) if self._has_tangent_jacobian() else None}
+            "min_batch": min_batch, "denoiser": compiled(self.denoiser),
+            "solve": compiled(self._solve) if sampler else None,
+            "jacobian": compiled(self._action_jacobian) if self._has_tangent_jacobian() else None}
         return self
 
     def _has_tangent_jacobian(self) -> bool:
@@ -452,7 +460,7 @@ class ContractiveDiffusionActor(TensorDictModuleBase):
         ts = ts.clone() if return_trajectory else ts  # the trajectory hands ts to the caller
         compiled = self._compiled_graph("solve")
         if compiled is not None and solver != "ddpm" and not return_trajectory and not torch.is_grad_enabled():
-            x, traj = compiled(*_plain(cond, x), ts, solver), None  # the whole solver loop as one graph
+            x, traj = compiled(cond, x, ts, solver), None  # the whole solver loop as one graph
         else:
             x0_fn = self.x0_fn(cond)
             # DDPM draws noise at every step: seed it with ``generator``, and keep it off outside RANDOM
